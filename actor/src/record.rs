@@ -1,0 +1,92 @@
+//! Frames of a real deathmatch into `.npz` (`ss`: N x H x W class ids,
+//! `rgb`: N x H x W x 3), the layout the thesis' recordings and numpy users
+//! use, for `segdoom codec bench`.
+
+use std::path::Path;
+
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+
+use crate::game::{DoomGame, GameConfig};
+use crate::{Result, mask};
+
+/// What a recording holds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recording {
+    /// Frames recorded.
+    pub frames: usize,
+    /// Episodes started.
+    pub episodes: usize,
+    /// Agent steps per second while recording (engine + mask building).
+    pub steps_per_second: f64,
+}
+
+/// A small deterministic generator for the recording agent's actions.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+}
+
+/// Plays `frames` agent steps with a random agent (seeded) and writes them.
+/// `progress(i)` is called after each frame.
+pub fn record_npz(
+    config: GameConfig,
+    frames: usize,
+    seed: u64,
+    out: &Path,
+    mut progress: impl FnMut(usize),
+) -> Result<Recording> {
+    let (h, w) = (config.height as usize, config.width as usize);
+    let mut game = DoomGame::start(config)?;
+    let mut rng = SplitMix(seed);
+    let mut ss = vec![0u8; frames * h * w];
+    let mut rgb = vec![0u8; frames * h * w * 3];
+    let mut episodes = 1;
+    let started = std::time::Instant::now();
+    let mut i = 0;
+    while i < frames {
+        if game.is_episode_finished()? {
+            game.new_episode()?;
+            episodes += 1;
+        }
+        if game.respawn_if_dead()? {
+            continue;
+        }
+        let Some(obs) = game.observe()? else {
+            game.step(9)?;
+            continue;
+        };
+        let labels: Vec<(u8, &str)> = obs.labels.iter().map(|(v, n)| (*v, n.as_str())).collect();
+        mask::build_mask(&obs.labels_buffer, w, &labels, &mut ss[i * h * w..(i + 1) * h * w]);
+        rgb[i * h * w * 3..(i + 1) * h * w * 3].copy_from_slice(&obs.rgb);
+        i += 1;
+        progress(i);
+        // Mostly moving forward, like a playing agent, so frames are varied.
+        let action = if rng.next() % 3 == 0 { (rng.next() % 18) as usize } else { 9 + (rng.next() % 9) as usize };
+        game.step(action)?;
+    }
+    let steps_per_second = frames as f64 / started.elapsed().as_secs_f64();
+    drop(game);
+    segdoom_pyhost::with_python(|py| {
+        let np = py.import("numpy")?;
+        let u8t = np.getattr("uint8")?;
+        let ss =
+            np.call_method1("frombuffer", (PyBytes::new(py, &ss), &u8t))?.call_method1("reshape", ((frames, h, w),))?;
+        let rgb = np
+            .call_method1("frombuffer", (PyBytes::new(py, &rgb), &u8t))?
+            .call_method1("reshape", ((frames, h, w, 3),))?;
+        let kwargs = pyo3::types::PyDict::new(py);
+        kwargs.set_item("ss", ss)?;
+        kwargs.set_item("rgb", rgb)?;
+        np.call_method("savez", (out.to_string_lossy().as_ref(),), Some(&kwargs))?;
+        Ok(())
+    })?;
+    Ok(Recording { frames, episodes, steps_per_second })
+}

@@ -1,0 +1,121 @@
+//! `EncodedFrame` (the wire message) to and from pixels.
+
+use segdoom_proto::v1::{Codec, EncodedFrame};
+
+use crate::{CodecError, ImageCodec, MaskCodec, MaskShape, Result, checked_frame_bytes};
+
+/// What an `EncodedFrame` holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameKind {
+    /// A class-id mask (1 channel).
+    Mask(MaskCodec),
+    /// An image (RGB: 3 channels).
+    Image(ImageCodec),
+}
+
+impl FrameKind {
+    /// The wire enum of this codec.
+    pub fn wire(self) -> Codec {
+        match self {
+            Self::Mask(MaskCodec::Raw) | Self::Image(ImageCodec::Raw) => Codec::Raw,
+            Self::Mask(MaskCodec::Rle) => Codec::Rle,
+            Self::Mask(MaskCodec::Rle4) => Codec::Rle4,
+            Self::Mask(MaskCodec::Segv1) => Codec::Segv1,
+            Self::Image(ImageCodec::Lz4) => Codec::Lz4,
+        }
+    }
+
+    /// Reads the kind of `frame` from its codec and channel count.
+    pub fn of(frame: &EncodedFrame) -> Result<Self> {
+        let codec =
+            Codec::try_from(frame.codec).map_err(|_| CodecError::UnsupportedCodec(format!("id {}", frame.codec)))?;
+        let mask = frame.channels == 1 && frame.num_classes > 0;
+        Ok(match (codec, mask) {
+            (Codec::Raw, true) => Self::Mask(MaskCodec::Raw),
+            (Codec::Rle, true) => Self::Mask(MaskCodec::Rle),
+            (Codec::Rle4, true) => Self::Mask(MaskCodec::Rle4),
+            (Codec::Segv1, true) => Self::Mask(MaskCodec::Segv1),
+            (Codec::Raw, false) => Self::Image(ImageCodec::Raw),
+            (Codec::Lz4, false) => Self::Image(ImageCodec::Lz4),
+            (c, m) => {
+                return Err(CodecError::UnsupportedCodec(format!(
+                    "{} for a {} frame",
+                    c.as_str_name(),
+                    if m { "mask" } else { "image" }
+                )));
+            }
+        })
+    }
+}
+
+/// Encodes a mask into a wire frame.
+pub fn encode_mask(codec: MaskCodec, mask: &[u8], shape: MaskShape, num_classes: u32) -> Result<EncodedFrame> {
+    let mut data = Vec::new();
+    codec.encode(mask, shape, num_classes, &mut data)?;
+    Ok(EncodedFrame {
+        codec: FrameKind::Mask(codec).wire() as i32,
+        height: shape.height,
+        width: shape.width,
+        channels: 1,
+        num_classes,
+        data: data.into(),
+    })
+}
+
+/// Encodes an H x W x C image into a wire frame.
+pub fn encode_image(codec: ImageCodec, pixels: &[u8], height: u32, width: u32, channels: u32) -> Result<EncodedFrame> {
+    let mut data = Vec::new();
+    codec.encode(pixels, height, width, channels, &mut data)?;
+    Ok(EncodedFrame {
+        codec: FrameKind::Image(codec).wire() as i32,
+        height,
+        width,
+        channels,
+        num_classes: 0,
+        data: data.into(),
+    })
+}
+
+/// Decodes any wire frame into `out` (exactly `height * width * channels`
+/// bytes), checking the header first so a hostile size never reaches an
+/// allocation.
+pub fn decode_frame(frame: &EncodedFrame, out: &mut [u8]) -> Result<FrameKind> {
+    let kind = FrameKind::of(frame)?;
+    checked_frame_bytes(frame.height, frame.width, frame.channels)?;
+    match kind {
+        FrameKind::Mask(c) => {
+            c.decode(&frame.data, MaskShape::new(frame.height, frame.width), frame.num_classes, out)?
+        }
+        FrameKind::Image(c) => c.decode(&frame.data, frame.height, frame.width, frame.channels, out)?,
+    }
+    Ok(kind)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wire_round_trip_and_header_checks() {
+        let shape = MaskShape::new(4, 8);
+        let mask: Vec<u8> = (0..32).map(|i| (i / 5 % 13) as u8).collect();
+        for codec in MaskCodec::ALL {
+            let f = encode_mask(codec, &mask, shape, 13).expect("encode");
+            let mut out = vec![0; 32];
+            assert_eq!(decode_frame(&f, &mut out).expect("decode"), FrameKind::Mask(codec));
+            assert_eq!(out, mask);
+            let mut wrong = f.clone();
+            wrong.height = 5;
+            assert!(decode_frame(&wrong, &mut out).is_err(), "{codec:?} shape mismatch");
+            let mut absurd = f.clone();
+            absurd.height = u32::MAX;
+            absurd.width = u32::MAX;
+            assert!(matches!(decode_frame(&absurd, &mut out), Err(CodecError::Shape(_))));
+        }
+        let mut lz4_mask = encode_mask(MaskCodec::Raw, &mask, shape, 13).expect("encode");
+        lz4_mask.codec = Codec::Lz4 as i32;
+        assert!(matches!(FrameKind::of(&lz4_mask), Err(CodecError::UnsupportedCodec(_))));
+        lz4_mask.codec = 99;
+        assert!(matches!(FrameKind::of(&lz4_mask), Err(CodecError::UnsupportedCodec(_))));
+    }
+}

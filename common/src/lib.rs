@@ -1,0 +1,66 @@
+//! Shared plumbing for every segdoom service: bus arguments and sessions, the
+//! key-expression map, tracing, strict TOML config loading and shutdown.
+//!
+//! # Layout
+//! - [`bus`]: [`bus::BusArgs`], the `--mode/--connect/--listen/--zenoh-config`
+//!   flags flattened into every service, and opening a zenoh session from them.
+//! - [`keys`]: every key expression segdoom uses, built here and nowhere else,
+//!   from validated [`keys::RunId`] and [`keys::ComponentId`] newtypes.
+//! - [`config`]: `deny_unknown_fields` TOML loading with errors naming the file.
+//! - [`shutdown`]: one signal that reaches every task and thread.
+//! - [`telemetry`]: the one tracing initialiser.
+
+// Tests may panic on failure; library code may not.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
+pub mod bus;
+pub mod config;
+pub mod keys;
+pub mod shutdown;
+pub mod telemetry;
+
+/// Errors of the shared plumbing.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// An id that cannot be part of a key expression.
+    #[error("invalid {what} {value:?}: use letters, digits, '-' and '_' only (1-64 characters)")]
+    InvalidId {
+        /// What the id names (run id, component id).
+        what: &'static str,
+        /// The rejected value.
+        value: String,
+    },
+    /// A bus setting zenoh did not accept.
+    #[error("bus configuration: {0}")]
+    BusConfig(String),
+    /// The zenoh session could not be opened.
+    #[error("cannot open the zenoh session: {0}")]
+    Open(String),
+    /// A config file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    ConfigRead {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A config file is not valid for its schema.
+    #[error("invalid config {path}: {message}")]
+    ConfigParse {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The parser's message (with line and column).
+        message: String,
+    },
+    /// A config value failed validation.
+    #[error("invalid config value `{field}`: {message}")]
+    ConfigValue {
+        /// The field.
+        field: &'static str,
+        /// What is wrong and what to do.
+        message: String,
+    },
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;

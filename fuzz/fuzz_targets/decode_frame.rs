@@ -1,0 +1,20 @@
+//! A whole `EncodedFrame` off the wire: protobuf decoding, then the header
+//! checks (absurd sizes must be refused before any allocation), then the codec.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use prost::Message;
+use segdoom_codec::{checked_frame_bytes, decode_frame};
+use segdoom_proto::v1::EncodedFrame;
+
+fuzz_target!(|input: &[u8]| {
+    let Ok(frame) = EncodedFrame::decode(input) else { return };
+    // The caller sizes the buffer from the header, as the learner does; keep
+    // the fuzzer's memory small.
+    let Ok(n) = checked_frame_bytes(frame.height, frame.width, frame.channels) else { return };
+    if n > 1 << 20 {
+        return;
+    }
+    let mut out = vec![0u8; n];
+    let _ = decode_frame(&frame, &mut out);
+});

@@ -1,0 +1,346 @@
+//! The networks.
+//!
+//! Thesis CNN (DESIGN.md section 5): Conv(C->32, k5 s4) BN ReLU; Conv(32->64,
+//! k4 s2) BN ReLU; Conv(64->64, k3 s1) BN ReLU; flatten (25,088 at 144x256);
+//! Linear(->128) BN1d ReLU; then separate policy and value heads of two Tanh
+//! layers. SB3's `MlpPolicy` replaces the CNN by a flatten.
+//!
+//! Initialisation is SB3's `ActorCriticPolicy.init_weights`: orthogonal
+//! weights with gain sqrt(2) for the extractor and both MLPs, 0.01 for the
+//! action head and 1 for the value head; zero biases; batch norm at weight 1,
+//! bias 0.
+
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+use crate::spec::{NetworkSpec, Representation};
+use crate::{Error, Result};
+
+/// Spatial size after the three convolutions, if positive.
+pub(crate) fn conv_out(n: u32) -> Option<u32> {
+    let n = i64::from(n);
+    let a = (n - 5).checked_div(4).filter(|_| n >= 5)? + 1;
+    let b = if a >= 4 { (a - 4) / 2 + 1 } else { return None };
+    let c = b - 2;
+    (c >= 1).then_some(c as u32)
+}
+
+/// Draws initial weights from its own seeded generator, so the same seed
+/// gives the same network even while other threads use libtorch's global
+/// generator (tch::manual_seed would race with them).
+pub(crate) struct Seeder(u64);
+
+impl Seeder {
+    fn next_u64(&mut self) -> u64 {
+        // SplitMix64.
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    /// Standard normal samples (Box-Muller).
+    fn normal(&mut self, n: usize) -> Vec<f32> {
+        (0..n)
+            .map(|_| {
+                let (u, v) = (self.uniform(), self.uniform());
+                ((-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()) as f32
+            })
+            .collect()
+    }
+
+    /// `torch.nn.init.orthogonal_` for a weight of shape `dims`: QR of a
+    /// normal [dims[0], rest] matrix, signs fixed by diag(R), scaled by `gain`.
+    fn orthogonal(&mut self, dims: &[i64], gain: f64) -> Result<Tensor> {
+        let rows = dims[0];
+        let cols: i64 = dims[1..].iter().product();
+        let mut flat = Tensor::from_slice(&self.normal((rows * cols) as usize)).f_view([rows, cols])?;
+        if rows < cols {
+            flat = flat.f_t_()?;
+        }
+        let (q, r) = Tensor::f_linalg_qr(&flat, "reduced")?;
+        let mut q = q * r.f_diag(0)?.f_sign()?;
+        if rows < cols {
+            q = q.f_t_()?;
+        }
+        Ok((q * gain).f_contiguous()?.f_view(dims)?)
+    }
+
+    /// Overwrites `weight` with an orthogonal draw. (tch's own
+    /// `Init::Orthogonal` also returns the flattened matrix for conv weights
+    /// without reshaping it back.)
+    fn init(&mut self, weight: &mut Tensor, gain: f64) -> Result<()> {
+        let q = self.orthogonal(&weight.size(), gain)?.f_to_device(weight.device())?;
+        tch::no_grad(|| weight.f_copy_(&q))?;
+        Ok(())
+    }
+}
+
+fn linear(p: nn::Path, i: i64, o: i64, gain: f64, seeder: &mut Seeder) -> Result<nn::Linear> {
+    let cfg = nn::LinearConfig { ws_init: nn::Init::Const(0.), bs_init: Some(nn::Init::Const(0.)), bias: true };
+    let mut l = nn::linear(p, i, o, cfg);
+    seeder.init(&mut l.ws, gain)?;
+    Ok(l)
+}
+
+fn conv(p: nn::Path, i: i64, o: i64, k: i64, stride: i64, seeder: &mut Seeder) -> Result<nn::Conv2D> {
+    let cfg =
+        nn::ConvConfig { stride, ws_init: nn::Init::Const(0.), bs_init: nn::Init::Const(0.), ..Default::default() };
+    let mut c = nn::conv2d(p, i, o, k, cfg);
+    seeder.init(&mut c.ws, std::f64::consts::SQRT_2)?;
+    Ok(c)
+}
+
+/// PyTorch's batch-norm initialisation (tch's default draws the weight
+/// uniformly from 0..1).
+fn batch_norm() -> nn::BatchNormConfig {
+    nn::BatchNormConfig { ws_init: nn::Init::Const(1.), bs_init: nn::Init::Const(0.), ..Default::default() }
+}
+
+struct Cnn {
+    convs: Vec<(nn::Conv2D, nn::BatchNorm)>,
+    linear: nn::Linear,
+    bn: nn::BatchNorm,
+}
+
+impl Cnn {
+    fn new(p: &nn::Path, spec: &NetworkSpec, seeder: &mut Seeder) -> Result<Self> {
+        let cnn = p / "features_extractor" / "cnn";
+        let layers = [(spec.channels() as i64, 32, 5, 4), (32, 64, 4, 2), (64, 64, 3, 1)];
+        // Indices as in SB3's nn.Sequential: conv, bn, relu, conv, bn, relu, ...
+        let convs = layers
+            .iter()
+            .enumerate()
+            .map(|(i, &(c_in, c_out, k, s))| {
+                let conv = conv(&cnn / (3 * i).to_string(), c_in, c_out, k, s, seeder)?;
+                let bn = nn::batch_norm2d(&cnn / (3 * i + 1).to_string(), c_out, batch_norm());
+                Ok((conv, bn))
+            })
+            .collect::<Result<_>>()?;
+        let flat = i64::from(64 * conv_out(spec.height).unwrap_or(1) * conv_out(spec.width).unwrap_or(1));
+        let lin = p / "features_extractor" / "linear";
+        let features = i64::from(spec.features);
+        Ok(Self {
+            convs,
+            linear: linear(&lin / "0", flat, features, std::f64::consts::SQRT_2, seeder)?,
+            bn: nn::batch_norm1d(&lin / "1", features, batch_norm()),
+        })
+    }
+
+    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let mut x = x.shallow_clone();
+        for (conv, bn) in &self.convs {
+            x = x.apply(conv).apply_t(bn, train).relu();
+        }
+        x.flatten(1, -1).apply(&self.linear).apply_t(&self.bn, train).relu()
+    }
+}
+
+struct Head {
+    l0: nn::Linear,
+    l2: nn::Linear,
+}
+
+impl Head {
+    fn new(p: nn::Path, inputs: i64, width: i64, seeder: &mut Seeder) -> Result<Self> {
+        let g = std::f64::consts::SQRT_2;
+        Ok(Self { l0: linear(&p / "0", inputs, width, g, seeder)?, l2: linear(&p / "2", width, width, g, seeder)? })
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        x.apply(&self.l0).tanh().apply(&self.l2).tanh()
+    }
+}
+
+/// Logits and values of a batch.
+#[derive(Debug)]
+pub struct PolicyOutput {
+    /// Action logits, `[N, num_actions]`.
+    pub logits: Tensor,
+    /// State values, `[N]`.
+    pub values: Tensor,
+}
+
+/// An actor-critic network and its variables.
+pub struct Policy {
+    spec: NetworkSpec,
+    vs: nn::VarStore,
+    cnn: Option<Cnn>,
+    pi: Head,
+    vf: Head,
+    action_net: nn::Linear,
+    value_net: nn::Linear,
+}
+
+impl std::fmt::Debug for Policy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Policy").field("spec", &self.spec).field("device", &self.vs.device()).finish()
+    }
+}
+
+impl Policy {
+    /// Builds the network of `spec` on `device`, initialised from `seed`
+    /// (deterministic: the same seed gives the same weights).
+    pub fn new(spec: NetworkSpec, device: Device, seed: u64) -> Result<Self> {
+        spec.validate()?;
+        let seeder = &mut Seeder(seed);
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let width = i64::from(spec.head_width);
+        let (cnn, inputs) = match spec.representation {
+            Representation::Vector => (None, i64::from(spec.obs_dim)),
+            _ => (Some(Cnn::new(&root, &spec, seeder)?), i64::from(spec.features)),
+        };
+        let mlp = &root / "mlp_extractor";
+        let pi = Head::new(&mlp / "policy_net", inputs, width, seeder)?;
+        let vf = Head::new(&mlp / "value_net", inputs, width, seeder)?;
+        // SB3 gains: 0.01 for the action head (near-uniform start), 1 for value.
+        let action_net = linear(&root / "action_net", width, i64::from(spec.num_actions), 0.01, seeder)?;
+        let value_net = linear(&root / "value_net", width, 1, 1.0, seeder)?;
+        Ok(Self { spec, vs, cnn, pi, vf, action_net, value_net })
+    }
+
+    /// The spec this network was built from.
+    pub fn spec(&self) -> &NetworkSpec {
+        &self.spec
+    }
+
+    /// The variables (for optimisers and weight transfer).
+    pub fn var_store(&self) -> &nn::VarStore {
+        &self.vs
+    }
+
+    /// Mutable variables.
+    pub fn var_store_mut(&mut self) -> &mut nn::VarStore {
+        &mut self.vs
+    }
+
+    /// The device the variables live on.
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// Forward pass on preprocessed float input (`[N, C, H, W]` in 0..1 for
+    /// images, `[N, obs_dim]` for vectors). `train` selects batch-norm mode:
+    /// batch statistics (and running-stat updates) for PPO updates, running
+    /// statistics for acting.
+    pub fn forward_t(&self, obs: &Tensor, train: bool) -> PolicyOutput {
+        let features = match &self.cnn {
+            Some(cnn) => cnn.forward_t(obs, train),
+            None => obs.flatten(1, -1),
+        };
+        let logits = self.pi.forward(&features).apply(&self.action_net);
+        let values = self.vf.forward(&features).apply(&self.value_net).squeeze_dim(-1);
+        PolicyOutput { logits, values }
+    }
+
+    /// Picks actions for a batch in eval mode without gradients: argmax when
+    /// `deterministic`, else a sample. Returns `(actions, log_probs, values)`.
+    pub fn act(&self, obs: &Tensor, deterministic: bool) -> (Tensor, Tensor, Tensor) {
+        tch::no_grad(|| {
+            let out = self.forward_t(obs, false);
+            let log_p = out.logits.log_softmax(-1, Kind::Float);
+            let actions =
+                if deterministic { log_p.argmax(-1, false) } else { log_p.exp().multinomial(1, true).squeeze_dim(-1) };
+            let lp = log_p.gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1);
+            (actions, lp, out.values)
+        })
+    }
+
+    /// Checks `obs` has the shape the spec expects (batch dimension free).
+    pub fn check_input(&self, obs: &Tensor) -> Result<()> {
+        let s = &self.spec;
+        let want: Vec<i64> = match s.representation {
+            Representation::Vector => vec![i64::from(s.obs_dim)],
+            _ => vec![i64::from(s.channels()), i64::from(s.height), i64::from(s.width)],
+        };
+        let got = obs.size();
+        if got.len() != want.len() + 1 || got[1..] != want[..] {
+            return Err(Error::Obs(format!("input shape {got:?}, the network expects [N, {want:?}]")));
+        }
+        Ok(())
+    }
+}
+
+/// Categorical log-probabilities of `actions` under `logits`.
+pub fn log_prob(logits: &Tensor, actions: &Tensor) -> Tensor {
+    logits.log_softmax(-1, Kind::Float).gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1)
+}
+
+/// Categorical entropy per row of `logits`.
+pub fn entropy(logits: &Tensor) -> Tensor {
+    let log_p = logits.log_softmax(-1, Kind::Float);
+    -(log_p.exp() * log_p).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float)
+}
+
+impl Module for Policy {
+    /// Eval-mode logits (for `tch` helpers that take a `Module`).
+    fn forward(&self, xs: &Tensor) -> Tensor {
+        self.forward_t(xs, false).logits
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn conv_weights_are_orthogonal_rows() {
+        let p = Policy::new(NetworkSpec::thesis(Representation::Ss, 1), Device::Cpu, 0).expect("build");
+        let w = &p.var_store().variables()["features_extractor.cnn.3.weight"];
+        assert_eq!(w.size(), [64, 32, 4, 4]);
+        // 64 rows of 512: orthonormal rows scaled by the gain sqrt(2).
+        let m = w.view([64, 512]);
+        let gram = m.matmul(&m.tr()) / 2.0;
+        let eye = Tensor::eye(64, (Kind::Float, Device::Cpu));
+        assert!(gram.allclose(&eye, 1e-4, 1e-4, false));
+        // Batch norm starts as the identity, as in PyTorch.
+        let bn = &p.var_store().variables()["features_extractor.cnn.1.weight"];
+        assert!(bn.allclose(&Tensor::ones([32], (Kind::Float, Device::Cpu)), 0., 0., false));
+    }
+
+    #[test]
+    fn flatten_size_matches_the_thesis() {
+        assert_eq!(conv_out(144), Some(14));
+        assert_eq!(conv_out(256), Some(28));
+        assert_eq!(64 * 14 * 28, 25_088);
+        assert_eq!(conv_out(33), Some(1));
+        assert_eq!(conv_out(32), None);
+    }
+
+    #[test]
+    fn shapes_modes_and_determinism() {
+        let spec = NetworkSpec::thesis(Representation::RgbSs, 1).with_frame(72, 128);
+        let a = Policy::new(spec.clone(), Device::Cpu, 7).expect("build");
+        let b = Policy::new(spec, Device::Cpu, 7).expect("build");
+        let x = Tensor::rand([3, 4, 72, 128], (Kind::Float, Device::Cpu));
+        a.check_input(&x).expect("shape");
+        let (oa, ob) = (a.forward_t(&x, false), b.forward_t(&x, false));
+        assert_eq!(oa.logits.size(), [3, 18]);
+        assert_eq!(oa.values.size(), [3]);
+        assert!(oa.logits.allclose(&ob.logits, 0., 0., false), "same seed, same network");
+        // Train mode normalises with batch statistics: a different function.
+        let t = a.forward_t(&x, true);
+        assert!(!t.logits.allclose(&oa.logits, 1e-6, 1e-6, false));
+        // The action head starts near uniform (gain 0.01).
+        assert!(f64::try_from(oa.logits.abs().max()).expect("scalar") < 0.5);
+        let (actions, lp, v) = a.act(&x, true);
+        assert_eq!((actions.size(), lp.size(), v.size()), (vec![3], vec![3], vec![3]));
+        assert!(a.check_input(&Tensor::zeros([3, 3, 72, 128], (Kind::Float, Device::Cpu))).is_err());
+    }
+
+    #[test]
+    fn mlp_policy_for_vectors() {
+        let p = Policy::new(NetworkSpec::mlp(4, 2), Device::Cpu, 0).expect("build");
+        let out = p.forward_t(&Tensor::zeros([5, 4], (Kind::Float, Device::Cpu)), false);
+        assert_eq!(out.logits.size(), [5, 2]);
+        let names: Vec<String> = p.var_store().variables().into_keys().collect();
+        assert!(names.contains(&"mlp_extractor.policy_net.0.weight".to_string()), "{names:?}");
+        assert_eq!(names.len(), 12);
+    }
+}

@@ -1,0 +1,137 @@
+//! Observations from codec frames to the network's input.
+//!
+//! An observation is the list of frames of one representation, in order:
+//! RGB `[rgb]`, SS `[mask]`, RGB+SS `[rgb, mask]`, SS(k) `[mask_oldest, ...,
+//! mask_newest]`. They decode into `[C, H, W]` bytes; [`preprocess`] turns a
+//! batch into floats the way the thesis fed them: RGB / 255, and class ids as
+//! `id * 20 / 255` (the thesis scaled ids by 20 to spread them over 0..255).
+
+use segdoom_codec::{FrameKind, decode_frame};
+use segdoom_proto::v1::EncodedFrame;
+use tch::{Device, Kind, Tensor};
+
+use crate::{Error, NetworkSpec, Representation, Result};
+
+/// Scale of a class id in the input (thesis: id * 20, then / 255).
+pub const SS_SCALE: f64 = 20.0 / 255.0;
+
+/// Which input channels are SS masks (the rest are RGB).
+pub fn ss_channels(spec: &NetworkSpec) -> Vec<bool> {
+    match spec.representation {
+        Representation::Rgb => vec![false; 3],
+        Representation::Ss => vec![true],
+        Representation::RgbSs => vec![false, false, false, true],
+        Representation::SsStack => vec![true; spec.stack as usize],
+        Representation::Vector => vec![],
+    }
+}
+
+/// Decodes one observation into `out` (`C * H * W` bytes, channels first).
+/// `scratch` is reused between calls for the RGB transpose.
+pub fn decode_observation(
+    spec: &NetworkSpec,
+    frames: &[EncodedFrame],
+    out: &mut [u8],
+    scratch: &mut Vec<u8>,
+) -> Result<()> {
+    let plane = (spec.height * spec.width) as usize;
+    let layout = ss_channels(spec);
+    if out.len() != plane * layout.len() {
+        return Err(Error::Obs(format!(
+            "output holds {} bytes, the observation needs {}",
+            out.len(),
+            plane * layout.len()
+        )));
+    }
+    let want_frames = match spec.representation {
+        Representation::Rgb | Representation::Ss => 1,
+        Representation::RgbSs => 2,
+        Representation::SsStack => spec.stack as usize,
+        Representation::Vector => return Err(Error::Obs("vector policies take no frames".into())),
+    };
+    if frames.len() != want_frames {
+        return Err(Error::Obs(format!("{} frames, {:?} needs {want_frames}", frames.len(), spec.representation)));
+    }
+    let mut channel = 0;
+    for f in frames {
+        if (f.height, f.width) != (spec.height, spec.width) {
+            return Err(Error::Obs(format!(
+                "a {}x{} frame for a {}x{} network",
+                f.height, f.width, spec.height, spec.width
+            )));
+        }
+        let is_mask = matches!(FrameKind::of(f).map_err(|e| Error::Obs(e.to_string()))?, FrameKind::Mask(_));
+        if channel >= layout.len() || layout[channel] != is_mask {
+            return Err(Error::Obs(format!(
+                "frame {channel}: {} where the representation wants the other kind",
+                if is_mask { "mask" } else { "image" }
+            )));
+        }
+        if is_mask {
+            decode_frame(f, &mut out[channel * plane..(channel + 1) * plane]).map_err(|e| Error::Obs(e.to_string()))?;
+            channel += 1;
+        } else {
+            if f.channels != 3 {
+                return Err(Error::Obs(format!("RGB frames have 3 channels, got {}", f.channels)));
+            }
+            scratch.resize(plane * 3, 0);
+            decode_frame(f, scratch).map_err(|e| Error::Obs(e.to_string()))?;
+            for (p, px) in scratch.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    out[(channel + c) * plane + p] = px[c];
+                }
+            }
+            channel += 3;
+        }
+    }
+    Ok(())
+}
+
+/// Converts a `[N, C, H, W]` uint8 batch to the network's float input.
+pub fn preprocess(spec: &NetworkSpec, obs: &Tensor) -> Tensor {
+    let layout = ss_channels(spec);
+    let scale: Vec<f32> = layout.iter().map(|&ss| if ss { SS_SCALE as f32 } else { 1.0 / 255.0 }).collect();
+    let scale = Tensor::from_slice(&scale).to_device(obs.device()).view([1, layout.len() as i64, 1, 1]);
+    obs.to_kind(Kind::Float) * scale
+}
+
+/// Decodes a batch of observations into the network's float input on `device`.
+pub fn batch_from_frames(spec: &NetworkSpec, batch: &[&[EncodedFrame]], device: Device) -> Result<Tensor> {
+    let c = ss_channels(spec).len();
+    let per = c * (spec.height * spec.width) as usize;
+    let mut bytes = vec![0u8; per * batch.len()];
+    let mut scratch = Vec::new();
+    for (obs, out) in batch.iter().zip(bytes.chunks_exact_mut(per)) {
+        decode_observation(spec, obs, out, &mut scratch)?;
+    }
+    let t =
+        Tensor::from_slice(&bytes).view([batch.len() as i64, c as i64, i64::from(spec.height), i64::from(spec.width)]);
+    Ok(preprocess(spec, &t.to_device(device)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use segdoom_codec::{ImageCodec, MaskCodec, MaskShape, encode_image, encode_mask};
+
+    #[test]
+    fn rgb_ss_observation_from_codec_frames() {
+        let spec = NetworkSpec::thesis(Representation::RgbSs, 1).with_frame(2, 3);
+        let rgb: Vec<u8> = (0..18).map(|i| i as u8 * 10).collect();
+        let mask = [0u8, 1, 2, 12, 12, 0];
+        let frames = [
+            encode_image(ImageCodec::Lz4, &rgb, 2, 3, 3).expect("rgb"),
+            encode_mask(MaskCodec::Segv1, &mask, MaskShape::new(2, 3), 13).expect("mask"),
+        ];
+        let x = batch_from_frames(&spec, &[&frames], Device::Cpu).expect("decode");
+        assert_eq!(x.size(), [1, 4, 2, 3]);
+        // Channel 0 is R of every pixel: rgb[0], rgb[3], ...
+        let r: Vec<f32> = Vec::try_from(x.get(0).get(0).flatten(0, -1)).expect("vec");
+        assert!((r[1] - 30.0 / 255.0).abs() < 1e-6, "{r:?}");
+        let ss: Vec<f32> = Vec::try_from(x.get(0).get(3).flatten(0, -1)).expect("vec");
+        assert!((ss[3] - 12.0 * 20.0 / 255.0).abs() < 1e-6, "{ss:?}");
+        // The wrong order of frames is an error, not garbage.
+        let swapped = [frames[1].clone(), frames[0].clone()];
+        assert!(batch_from_frames(&spec, &[&swapped], Device::Cpu).is_err());
+    }
+}

@@ -1,0 +1,128 @@
+//! Embedded CPython for segdoom (pyo3), wired to the project virtualenv.
+//!
+//! segdoom runs ViZDoom, numpy and (in tests and benchmarks) PyTorch inside
+//! its own process. The binary must work with an empty environment, so the
+//! build bakes in the virtualenv's `site-packages` (see `segdoom-build`), and
+//! [`init`] puts it at the *front* of `sys.path` before the first import, with
+//! its `.pth` files processed — ahead of the base interpreter's own
+//! site-packages, whose numpy may be a different version.
+//!
+//! `SEGDOOM_VENV=/path/to/venv` at run time points at another virtualenv.
+//!
+//! # Layout
+//! - [`init`]: one-time interpreter set-up; every entry point calls it.
+//! - [`with_python`]: run a closure holding the GIL, after [`init`].
+//! - [`site_packages`]: which directory is used.
+
+// Tests may panic on failure; library code may not.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use pyo3::prelude::*;
+
+/// Errors of the embedded interpreter.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The virtualenv's site-packages is missing.
+    #[error("python packages not found at {0}: run scripts/setup (or set SEGDOOM_VENV to a virtualenv)")]
+    MissingVenv(PathBuf),
+    /// Python raised.
+    #[error("python: {0}")]
+    Python(String),
+}
+
+impl From<PyErr> for Error {
+    fn from(e: PyErr) -> Self {
+        Python::attach(|py| {
+            let tb = e.traceback(py).and_then(|tb| tb.format().ok()).unwrap_or_default();
+            Error::Python(format!("{tb}{e}"))
+        })
+    }
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The `site-packages` segdoom loads Python packages from.
+pub fn site_packages() -> PathBuf {
+    if let Some(venv) = std::env::var_os("SEGDOOM_VENV") {
+        let lib = PathBuf::from(venv).join("lib");
+        // The one pythonX.Y directory of the venv.
+        if let Ok(entries) = std::fs::read_dir(&lib) {
+            for e in entries.flatten() {
+                let sp = e.path().join("site-packages");
+                if e.file_name().to_string_lossy().starts_with("python") && sp.is_dir() {
+                    return sp;
+                }
+            }
+        }
+        return lib;
+    }
+    PathBuf::from(env!("SEGDOOM_SITE_PACKAGES"))
+}
+
+const SETUP: &str = r#"
+import site, sys
+before = list(sys.path)
+# Processes the .pth files too; the directory may already be on the path (the
+# interpreter finds the venv itself when its python is first on PATH).
+site.addsitedir(SITE)
+front = [SITE] + [p for p in sys.path if p not in before and p != SITE]
+sys.path[:] = front + [p for p in sys.path if p not in front]
+# Embedded interpreters have no argv; some packages read sys.argv[0].
+if not getattr(sys, "argv", None):
+    sys.argv = ["segdoom"]
+"#;
+
+static INIT: OnceLock<Result<(), String>> = OnceLock::new();
+
+/// Starts the interpreter (once per process) with the virtualenv on `sys.path`.
+pub fn init() -> Result<()> {
+    INIT.get_or_init(|| {
+        let sp = site_packages();
+        if !sp.is_dir() {
+            return Err(Error::MissingVenv(sp).to_string());
+        }
+        Python::attach(|py| -> PyResult<()> {
+            let globals = pyo3::types::PyDict::new(py);
+            globals.set_item("SITE", sp.to_string_lossy().as_ref())?;
+            let code =
+                std::ffi::CString::new(SETUP).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))?;
+            py.run(&code, Some(&globals), None)
+        })
+        .map_err(|e| Error::from(e).to_string())
+    })
+    .clone()
+    .map_err(Error::Python)
+}
+
+/// Runs `f` with the GIL held, after [`init`].
+pub fn with_python<R>(f: impl for<'py> FnOnce(Python<'py>) -> PyResult<R>) -> Result<R> {
+    init()?;
+    Python::attach(f).map_err(Error::from)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn venv_packages_come_first() {
+        let (numpy_file, first, os) = with_python(|py| {
+            let np = py.import("numpy")?;
+            let file: String = np.getattr("__file__")?.extract()?;
+            let path: Vec<String> = py.import("sys")?.getattr("path")?.extract()?;
+            let os: String = py.import("os")?.getattr("__file__")?.extract()?;
+            Ok((file, path[0].clone(), os))
+        })
+        .expect("numpy imports");
+        let sp = site_packages();
+        assert!(numpy_file.starts_with(&*sp.to_string_lossy()), "{numpy_file} not under {}", sp.display());
+        assert_eq!(PathBuf::from(first), sp);
+        // The standard library of the venv's own base interpreter, not
+        // whichever python3 is first on PATH (or Debian's).
+        assert!(os.starts_with(env!("SEGDOOM_PYTHON_BASE")), "os from {os}");
+    }
+}

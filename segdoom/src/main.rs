@@ -1,0 +1,73 @@
+//! The `segdoom` command: parses arguments, starts tracing, and hands each
+//! subcommand to its library; errors become one message and exit code 1 here.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+mod codec_cmd;
+
+/// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
+/// segmentation, as a distributed actor-learner system over zenoh.
+#[derive(Debug, Parser)]
+#[command(name = "segdoom", version, about, long_about = None)]
+struct Cli {
+    /// More logging (-v debug, -vv trace); SEGDOOM_LOG=... overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Write the segdoom.v1 protobuf schema so other tools can decode our messages.
+    Schema {
+        /// Where to write the encoded google.protobuf.FileDescriptorSet.
+        #[arg(long, value_name = "FILE")]
+        descriptor_set: PathBuf,
+    },
+    /// Observation codecs: record real frames and benchmark the codecs on them.
+    #[command(subcommand)]
+    Codec(CodecCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum CodecCommand {
+    /// Record frames (RGB and ground-truth SS) of a real deathmatch into an .npz.
+    Record(codec_cmd::RecordArgs),
+    /// Bytes per frame and frames/s of every codec, beside the thesis' numpy RLE
+    /// and sb3-extra-buffers measured in the same run on the same frames.
+    Bench(codec_cmd::BenchArgs),
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Schema { descriptor_set } => {
+            std::fs::write(&descriptor_set, segdoom_proto::FILE_DESCRIPTOR_SET)
+                .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", descriptor_set.display()))?;
+            tracing::info!(path = %descriptor_set.display(), package = segdoom_proto::PACKAGE, "wrote descriptor set");
+            Ok(())
+        }
+        Command::Codec(CodecCommand::Record(args)) => codec_cmd::record(args),
+        Command::Codec(CodecCommand::Bench(args)) => codec_cmd::bench(args),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    segdoom_common::telemetry::init(cli.verbose);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // The one place an error reaches the user: a plain message, no log
+            // decoration, so it reads as what to do next.
+            #[allow(clippy::print_stderr)]
+            {
+                eprintln!("error: {e:#}");
+            }
+            ExitCode::FAILURE
+        }
+    }
+}
