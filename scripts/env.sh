@@ -1,6 +1,6 @@
 # Sourced by the other scripts: where the virtualenv is, and the build
 # environment tch and pyo3 need. Not meant to be run.
-segdoom_root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+segdoom_root=$(cd -- "$(dirname -- "${BASH_SOURCE[0]}")/.." >/dev/null && pwd)
 # SEGDOOM_VENV keeps the virtualenv outside the clone (CI reuses one); the
 # repository's .venv then links to it.
 segdoom_venv=${SEGDOOM_VENV:-$segdoom_root/.venv}

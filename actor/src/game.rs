@@ -75,6 +75,16 @@ impl GameConfig {
                 }
             }
         }
+        // ViZDoom splits game arguments on spaces, so +viz_bots_path cannot
+        // carry a path with whitespace.
+        if let Some(p) = &self.bots_cfg {
+            if p.to_string_lossy().chars().any(char::is_whitespace) {
+                return Err(Error::Config(format!(
+                    "bots_cfg {} contains whitespace, which ViZDoom's argument parser splits: move or link it",
+                    p.display()
+                )));
+            }
+        }
         if self.frame_skip == 0 {
             return Err(Error::Config("frame_skip must be at least 1".into()));
         }

@@ -173,11 +173,13 @@ impl MaskShape {
 
 /// `height * width * channels` if non-zero and at most [`MAX_FRAME_BYTES`].
 pub fn checked_frame_bytes(height: u32, width: u32, channels: u32) -> Result<usize> {
-    let n = u64::from(height) * u64::from(width) * u64::from(channels);
+    // u128: three u32 factors can overflow u64, and a wrapped product would
+    // let an absurd header through.
+    let n = u128::from(height) * u128::from(width) * u128::from(channels);
     if n == 0 {
         return Err(CodecError::Shape(format!("{height}x{width}x{channels} is empty")));
     }
-    if n > MAX_FRAME_BYTES as u64 {
+    if n > MAX_FRAME_BYTES as u128 {
         return Err(CodecError::Shape(format!(
             "{height}x{width}x{channels} is {n} bytes, above the {MAX_FRAME_BYTES}-byte limit"
         )));

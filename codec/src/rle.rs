@@ -4,16 +4,18 @@
 //! `rle()` (thesis appendix, "Vectorised RLE Implementation in NumPy"): runs
 //! may cross row boundaries; run `i` has `values[i]`, `starts[i]`, `lengths[i]`.
 //!
-//! `rle` bytes: `values` (u8 each), then `starts`, then `lengths`, each in the
-//! smallest unsigned little-endian width that holds the pixel count (u8 up to
-//! 255 pixels, u16 up to 65,535 — the thesis' 144x256 — else u32). No header:
-//! the run count follows from the length.
+//! `rle` bytes: the run count as a varint, then `values` (u8 each), `starts`
+//! and `lengths`, each in the smallest unsigned little-endian width that holds
+//! the pixel count (u8 up to 255 pixels, u16 up to 65,535 — the thesis'
+//! 144x256 — else u32). The three arrays are the thesis layout byte for byte;
+//! the count (2 bytes at thesis sizes) is ours: without it a truncated frame
+//! can be the valid encoding of another frame, and truncation must be an error.
 //!
 //! `rle4` (the thesis' RLE-EX) packs the values two per byte, the even run in
 //! the low nibble; an odd count leaves the last high nibble zero. Needs at most
 //! 16 classes.
 
-use crate::{CodecError, MaskShape, Result};
+use crate::{CodecError, MaskShape, Result, varint};
 
 /// Runs of a flattened mask as the thesis' numpy code returns them:
 /// `(lengths, starts, values)`.
@@ -116,6 +118,7 @@ fn encode_indices(r: &Runs, pixels: usize, out: &mut Vec<u8>) {
 /// Thesis RLE. The caller has validated shape and classes.
 pub(crate) fn encode(mask: &[u8], out: &mut Vec<u8>) {
     let r = runs(mask);
+    varint::put(out, r.values.len() as u64);
     out.extend_from_slice(&r.values);
     encode_indices(&r, mask.len(), out);
 }
@@ -124,6 +127,7 @@ pub(crate) fn encode(mask: &[u8], out: &mut Vec<u8>) {
 pub(crate) fn encode4(mask: &[u8], num_classes: u32, out: &mut Vec<u8>) -> Result<()> {
     check_nibble_classes(num_classes)?;
     let r = runs(mask);
+    varint::put(out, r.values.len() as u64);
     for pair in r.values.chunks(2) {
         out.push(pair[0] | (pair.get(1).copied().unwrap_or(0) << 4));
     }
@@ -181,39 +185,50 @@ fn fill_runs(
     Ok(())
 }
 
+/// Reads the run count and checks the rest is exactly `body(count)` bytes.
+fn read_count(
+    codec: &'static str,
+    data: &[u8],
+    shape: MaskShape,
+    pixels: usize,
+    body: impl Fn(usize) -> usize,
+) -> Result<(usize, usize)> {
+    let mut pos = 0;
+    let Some(count) = varint::get(data, &mut pos) else {
+        return Err(if data.len() >= 5 {
+            bad_length(codec, data.len(), shape, "run count varint longer than 5 bytes")
+        } else {
+            CodecError::Truncated { codec, offset: data.len(), len: data.len() }
+        });
+    };
+    if count == 0 || count > pixels as u64 {
+        return Err(bad_length(codec, data.len(), shape, "run count is 0 or above the pixel count"));
+    }
+    let count = count as usize;
+    let need = pos + body(count);
+    if data.len() < need {
+        return Err(CodecError::Truncated { codec, offset: data.len(), len: need });
+    }
+    if data.len() > need {
+        return Err(CodecError::TrailingBytes { codec, extra: data.len() - need });
+    }
+    Ok((count, pos))
+}
+
 /// Decodes thesis RLE into `out` (exactly the frame's pixels).
 pub(crate) fn decode(data: &[u8], shape: MaskShape, num_classes: u32, out: &mut [u8]) -> Result<()> {
     let w = index_width(out.len());
-    let per_run = 1 + 2 * w;
-    if data.is_empty() || data.len() % per_run != 0 {
-        return Err(bad_length("rle", data.len(), shape, "not a whole number of runs"));
-    }
-    let count = data.len() / per_run;
-    if count > out.len() {
-        return Err(bad_length("rle", data.len(), shape, "more runs than pixels"));
-    }
-    let (values, index) = data.split_at(count);
+    let (count, header) = read_count("rle", data, shape, out.len(), |c| c * (1 + 2 * w))?;
+    let (values, index) = data[header..].split_at(count);
     fill_runs("rle", count, |i| values[i], index, w, num_classes, out)
-}
-
-/// Run count whose RLE-EX encoding is `len` bytes, if any.
-fn rle4_count(len: usize, w: usize) -> Option<usize> {
-    let size = |r: usize| r.div_ceil(2) + 2 * w * r;
-    let guess = (2 * len) / (4 * w + 1);
-    [guess.saturating_sub(1), guess, guess + 1].into_iter().find(|&r| r > 0 && size(r) == len)
 }
 
 /// Decodes thesis RLE-EX into `out`.
 pub(crate) fn decode4(data: &[u8], shape: MaskShape, num_classes: u32, out: &mut [u8]) -> Result<()> {
     check_nibble_classes(num_classes)?;
     let w = index_width(out.len());
-    let Some(count) = rle4_count(data.len(), w) else {
-        return Err(bad_length("rle4", data.len(), shape, "not a whole number of runs"));
-    };
-    if count > out.len() {
-        return Err(bad_length("rle4", data.len(), shape, "more runs than pixels"));
-    }
-    let (packed, index) = data.split_at(count.div_ceil(2));
+    let (count, header) = read_count("rle4", data, shape, out.len(), |c| c.div_ceil(2) + 2 * w * c)?;
+    let (packed, index) = data[header..].split_at(count.div_ceil(2));
     if count % 2 == 1 && packed[count / 2] >> 4 != 0 {
         return Err(bad_length("rle4", data.len(), shape, "padding nibble is not zero"));
     }
@@ -257,15 +272,5 @@ mod tests {
         assert_eq!(index_width(256), 2);
         assert_eq!(index_width(144 * 256), 2);
         assert_eq!(index_width(65_536), 4);
-    }
-
-    #[test]
-    fn rle4_count_inverts_size() {
-        for w in [1, 2, 4] {
-            for r in 1usize..200 {
-                let len = r.div_ceil(2) + 2 * w * r;
-                assert_eq!(rle4_count(len, w), Some(r));
-            }
-        }
     }
 }

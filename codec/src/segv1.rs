@@ -151,6 +151,27 @@ fn truncated(data: &[u8], offset: usize) -> CodecError {
     CodecError::Truncated { codec: CODEC, offset, len: data.len() }
 }
 
+fn malformed(data: &[u8], width: usize, n: usize, why: &'static str) -> CodecError {
+    CodecError::BadLength {
+        codec: CODEC,
+        len: data.len(),
+        height: (n / width.max(1)) as u32,
+        width: width as u32,
+        channels: 1,
+        why,
+    }
+}
+
+/// Reads a varint, telling a stream that ends inside it from an over-long one.
+fn read_varint(data: &[u8], i: &mut usize, width: usize, n: usize) -> Result<u64> {
+    let start = *i;
+    match varint::get(data, i) {
+        Some(v) => Ok(v),
+        None if data.len() - start >= 5 => Err(malformed(data, width, n, "varint longer than 5 bytes")),
+        None => Err(truncated(data, data.len())),
+    }
+}
+
 /// Decodes into `out` (exactly the frame's pixels).
 pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]) -> Result<()> {
     if num_classes > 16 {
@@ -164,7 +185,7 @@ pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]
         if i == data.len() {
             return Err(truncated(data, i));
         }
-        let head = varint::get(data, &mut i).ok_or_else(|| truncated(data, i))?;
+        let head = read_varint(data, &mut i, width, n)?;
         let copy = head >> 1;
         if copy > (n - pos) as u64 {
             return Err(over(pos as u64 + copy));
@@ -173,7 +194,7 @@ pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]
         pos += copy as usize;
         if pos == n {
             if head & 1 != 0 {
-                return Err(over(n as u64 + 1));
+                return Err(malformed(data, width, n, "runs announced after the frame is full"));
             }
             if i != data.len() {
                 return Err(CodecError::TrailingBytes { codec: CODEC, extra: data.len() - i });
@@ -181,16 +202,9 @@ pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]
             return Ok(());
         }
         let count = if head & 1 == 1 {
-            let c = varint::get(data, &mut i).ok_or_else(|| truncated(data, i))?;
+            let c = read_varint(data, &mut i, width, n)?;
             if c < 2 || c > (n - pos) as u64 {
-                return Err(CodecError::BadLength {
-                    codec: CODEC,
-                    len: data.len(),
-                    height: (n / width.max(1)) as u32,
-                    width: width as u32,
-                    channels: 1,
-                    why: "section run count out of range",
-                });
+                return Err(malformed(data, width, n, "section run count out of range"));
             }
             c as usize
         } else {
@@ -204,7 +218,7 @@ pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]
                 return Err(CodecError::ClassOutOfRange { codec: CODEC, id: value.into(), num_classes });
             }
             let len = match b & 0x0f {
-                0 => varint::get(data, &mut i).ok_or_else(|| truncated(data, i))? + 16,
+                0 => read_varint(data, &mut i, width, n)? + 16,
                 l => u64::from(l),
             };
             if len == 0 {

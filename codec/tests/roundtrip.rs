@@ -105,6 +105,9 @@ fn adversarial_masks_round_trip() {
     // Checkerboard: every pixel differs from the one above and the one left.
     let checker: Vec<u8> = (0..n).map(|i| ((i / 256 + i % 256) % 2) as u8).collect();
     check_round_trip(THESIS, 2, &checker);
+    // Above 65,535 pixels the thesis layouts switch to 4-byte indices.
+    let big = MaskShape::new(257, 256);
+    check_round_trip(big, 13, &(0..257 * 256).map(|i| ((i / 1000) % 13) as u8).collect::<Vec<_>>());
     // Runs crossing row boundaries, and a one-row and one-column frame.
     check_round_trip(MaskShape::new(1, 1000), 13, &(0..1000).map(|i| (i / 333) as u8).collect::<Vec<_>>());
     check_round_trip(MaskShape::new(1000, 1), 13, &(0..1000).map(|i| (i / 333) as u8).collect::<Vec<_>>());
@@ -145,12 +148,12 @@ fn class_out_of_range_is_rejected_both_ways() {
 #[test]
 fn runs_that_do_not_sum_are_rejected() {
     let shape = MaskShape::new(2, 4);
-    // rle, u8 indices: 2 runs covering 4 + 3 = 7 of 8 pixels.
-    let short = [0u8, 1, 0, 4, 4, 3];
+    // rle, u8 indices: count 2, 2 runs covering 4 + 3 = 7 of 8 pixels.
+    let short = [2u8, 0, 1, 0, 4, 4, 3];
     let err = MaskCodec::Rle.decode(&short, shape, 13, &mut [0; 8]).expect_err("short");
     assert!(matches!(err, CodecError::RunsDoNotSum { covered: 7, expected: 8, .. }), "{err}");
     // A start that disagrees with the lengths before it.
-    let bad_start = [0u8, 1, 0, 5, 4, 4];
+    let bad_start = [2u8, 0, 1, 0, 5, 4, 4];
     let err = MaskCodec::Rle.decode(&bad_start, shape, 13, &mut [0; 8]).expect_err("start");
     assert!(matches!(err, CodecError::BadStart { index: 1, .. }), "{err}");
     // segv1: a copy longer than the frame.
@@ -175,4 +178,20 @@ fn shape_mismatch_and_absurd_sizes_are_errors_without_allocation() {
         let err = codec.decode(&enc, MaskShape::new(0, 4), 13, &mut []).expect_err("empty");
         assert!(matches!(err, CodecError::Shape(_)), "{err}");
     }
+    // A product that wraps around u64 must not pass for a normal frame size:
+    // 3019417088 * 24634567 * 248 = 2^64 + 144 * 256 * 3.
+    let err = segdoom_codec::checked_frame_bytes(3_019_417_088, 24_634_567, 248).expect_err("wraps u64");
+    assert!(err.to_string().contains("limit"), "{err}");
+}
+
+#[test]
+fn segv1_reports_overlong_varints_and_misplaced_flags() {
+    let shape = MaskShape::new(2, 4);
+    let err = MaskCodec::Segv1.decode(&[0xff; 6], shape, 13, &mut [0; 8]).expect_err("overlong");
+    assert!(err.to_string().contains("varint"), "{err}");
+    let err = MaskCodec::Segv1.decode(&[0xff, 0xff], shape, 13, &mut [0; 8]).expect_err("cut varint");
+    assert!(matches!(err, CodecError::Truncated { .. }), "{err}");
+    // copy 8 of 8 with the "several runs follow" flag.
+    let err = MaskCodec::Segv1.decode(&[8 << 1 | 1], shape, 13, &mut [0; 8]).expect_err("flag at end");
+    assert!(err.to_string().contains("after the frame is full"), "{err}");
 }

@@ -15,6 +15,10 @@ use crate::{Error, NetworkSpec, Representation, Result};
 /// Scale of a class id in the input (thesis: id * 20, then / 255).
 pub const SS_SCALE: f64 = 20.0 / 255.0;
 
+/// Most classes a mask may declare: with `id * 20` the thesis' uint8 input
+/// holds ids 0..=12 only (13 * 20 = 260 would wrap).
+pub const MAX_CLASSES: u32 = 13;
+
 /// Which input channels are SS masks (the rest are RGB).
 pub fn ss_channels(spec: &NetworkSpec) -> Vec<bool> {
     match spec.representation {
@@ -68,6 +72,12 @@ pub fn decode_observation(
             )));
         }
         if is_mask {
+            if f.num_classes > MAX_CLASSES {
+                return Err(Error::Obs(format!(
+                    "a mask of {} classes: the network input encodes at most {MAX_CLASSES} (id * 20 / 255)",
+                    f.num_classes
+                )));
+            }
             decode_frame(f, &mut out[channel * plane..(channel + 1) * plane]).map_err(|e| Error::Obs(e.to_string()))?;
             channel += 1;
         } else {

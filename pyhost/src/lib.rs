@@ -98,9 +98,39 @@ pub fn init() -> Result<()> {
     .map_err(Error::Python)
 }
 
+/// Gives the calling thread one Python thread state for the rest of its life.
+///
+/// pyo3 creates a thread state on every outermost `attach` and deletes it on
+/// the way out. pybind11 extensions (vizdoom) cache the thread state they
+/// first saw in their own thread-local storage and use it on later calls, so
+/// with per-call thread states they end up on a freed one (seen: SIGSEGV in
+/// vizdoom's first numpy conversion). Holding one `PyGILState_Ensure` per
+/// thread, with the GIL released, keeps that state alive; pyo3's own
+/// ensure/release pairs then nest inside it.
+fn keep_thread_state() {
+    thread_local!(static KEPT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) });
+    KEPT.with(|kept| {
+        if kept.get() {
+            return;
+        }
+        // SAFETY: `init` has initialised the interpreter. We only take the
+        // extra reference when this thread does not hold the GIL (not inside
+        // an `attach`), so releasing it right after leaves every caller's view
+        // of the GIL unchanged.
+        unsafe {
+            if pyo3::ffi::PyGILState_Check() == 0 {
+                let _ = pyo3::ffi::PyGILState_Ensure();
+                pyo3::ffi::PyEval_SaveThread();
+                kept.set(true);
+            }
+        }
+    });
+}
+
 /// Runs `f` with the GIL held, after [`init`].
 pub fn with_python<R>(f: impl for<'py> FnOnce(Python<'py>) -> PyResult<R>) -> Result<R> {
     init()?;
+    keep_thread_state();
     Python::attach(f).map_err(Error::from)
 }
 

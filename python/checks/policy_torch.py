@@ -1,11 +1,15 @@
 """Rebuilds segdoom's policy network in plain torch.nn and runs it.
 
-Used by policy/tests/torch_equivalence.rs: for every case it loads segdoom's
-.safetensors file into an independently written torch module with
-load_state_dict(strict=True), runs the saved input in eval mode and writes
-logits and values for the Rust side to compare.
+Used by policy/tests/torch_equivalence.rs. For every case it
+- loads segdoom's .safetensors file into an independently written torch module
+  with load_state_dict(strict=True) and runs the saved input in eval mode, then
+  in train mode (batch statistics, as PPO updates use);
+- builds a second module of the same spec with PyTorch's own random weights
+  (and random batch-norm statistics), saves it as "torch_weights" for segdoom
+  to load, and runs it in eval mode.
+All outputs go to "output" for the Rust side to compare.
 
-usage: policy_torch.py CASES.json   (a list of {"weights", "input", "output"})
+usage: policy_torch.py CASES.json   (a list of {"weights", "input", "output", "torch_weights"})
 """
 
 import json
@@ -67,15 +71,30 @@ class Policy(nn.Module):
 
 
 def main():
+    torch.manual_seed(0)
     for case in json.load(open(sys.argv[1])):
         with safe_open(case["weights"], "pt") as f:
-            spec = json.loads(f.metadata()["segdoom.spec"])
+            meta = f.metadata()
+        spec = json.loads(meta["segdoom.spec"])
+        obs = load_file(case["input"])["obs"]
         model = Policy(spec)
         model.load_state_dict(load_file(case["weights"]), strict=True)
-        model.eval()
+        out = {}
         with torch.no_grad():
-            logits, values = model(load_file(case["input"])["obs"])
-        save_file({"logits": logits.contiguous(), "values": values.contiguous()}, case["output"])
+            model.eval()
+            out["logits"], out["values"] = model(obs)
+            model.train()
+            out["train_logits"], out["train_values"] = model(obs)
+            theirs = Policy(spec)
+            for name, buf in theirs.named_buffers():
+                if name.endswith("running_mean"):
+                    buf.copy_(torch.randn_like(buf) * 0.1)
+                elif name.endswith("running_var"):
+                    buf.copy_(torch.rand_like(buf) + 0.5)
+            theirs.eval()
+            out["torch_logits"], out["torch_values"] = theirs(obs)
+        save_file(theirs.state_dict(), case["torch_weights"], metadata=meta)
+        save_file({k: v.contiguous() for k, v in out.items()}, case["output"])
 
 
 if __name__ == "__main__":

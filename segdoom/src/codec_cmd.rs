@@ -51,6 +51,11 @@ fn bar(len: u64, what: &str) -> ProgressBar {
 
 /// Records frames of a real deathmatch played by a seeded random agent.
 pub fn record(args: RecordArgs) -> anyhow::Result<()> {
+    // numpy's savez appends ".npz" to any other name, so the file would not be
+    // where the user asked.
+    if args.out.extension().is_none_or(|e| e != "npz") {
+        bail!("--out {} must end in .npz", args.out.display());
+    }
     let bots_cfg = args.bots_cfg.or_else(|| {
         let beside = args.wad.as_ref()?.parent()?.join("bots.cfg");
         beside.is_file().then_some(beside)

@@ -69,11 +69,14 @@ fn record_then_bench_on_real_map1_frames() {
     let rows = doc["rows"].as_array().expect("rows");
     let find = |codec: &str| rows.iter().find(|r| r["codec"] == codec).unwrap_or_else(|| panic!("{codec} row"));
     let pct = |codec: &str| find(codec)["percent_of_rgb"].as_f64().expect("number");
+    let bytes = |codec: &str| find(codec)["bytes_per_frame"].as_f64().expect("number");
     // Sizes are deterministic facts of the codecs, not timings: the thesis
-    // layouts must agree with the numpy anchors byte for byte, and segv1 must
-    // beat both.
-    assert!((pct("rle") - pct("numpy rle")).abs() < 1e-9, "rle {} vs numpy {}", pct("rle"), pct("numpy rle"));
-    assert!((pct("rle4") - pct("numpy rle-ex")).abs() < 1e-9);
+    // layouts hold the numpy anchors' arrays byte for byte plus our varint run
+    // count (1-3 bytes), and segv1 must beat both.
+    for (ours, numpy) in [("rle", "numpy rle"), ("rle4", "numpy rle-ex")] {
+        let extra = bytes(ours) - bytes(numpy);
+        assert!((1.0..=3.0).contains(&extra), "{ours} {} vs {numpy} {}", bytes(ours), bytes(numpy));
+    }
     assert!(pct("segv1") < pct("rle4") && pct("rle4") < pct("rle"), "{rows:?}");
     assert!((pct("raw") - 100.0 / 3.0).abs() < 1e-9);
     for anchor in ["rle", "zstd", "lz4-block"] {
