@@ -69,21 +69,21 @@ impl GameConfig {
     /// Checks the values before an engine is started.
     pub fn validate(&self) -> Result<()> {
         for (what, p) in [("wad", &self.wad), ("bots_cfg", &self.bots_cfg)] {
-            if let Some(p) = p {
-                if !p.is_file() {
-                    return Err(Error::Config(format!("{what} {} does not exist", p.display())));
-                }
+            if let Some(p) = p
+                && !p.is_file()
+            {
+                return Err(Error::Config(format!("{what} {} does not exist", p.display())));
             }
         }
         // ViZDoom splits game arguments on spaces, so +viz_bots_path cannot
         // carry a path with whitespace.
-        if let Some(p) = &self.bots_cfg {
-            if p.to_string_lossy().chars().any(char::is_whitespace) {
-                return Err(Error::Config(format!(
-                    "bots_cfg {} contains whitespace, which ViZDoom's argument parser splits: move or link it",
-                    p.display()
-                )));
-            }
+        if let Some(p) = &self.bots_cfg
+            && p.to_string_lossy().chars().any(char::is_whitespace)
+        {
+            return Err(Error::Config(format!(
+                "bots_cfg {} contains whitespace, which ViZDoom's argument parser splits: move or link it",
+                p.display()
+            )));
         }
         if self.frame_skip == 0 {
             return Err(Error::Config("frame_skip must be at least 1".into()));

@@ -69,7 +69,8 @@ pub fn record_npz(
         i += 1;
         progress(i);
         // Mostly moving forward, like a playing agent, so frames are varied.
-        let action = if rng.next() % 3 == 0 { (rng.next() % 18) as usize } else { 9 + (rng.next() % 9) as usize };
+        let action =
+            if rng.next().is_multiple_of(3) { (rng.next() % 18) as usize } else { 9 + (rng.next() % 9) as usize };
         game.step(action)?;
     }
     let steps_per_second = frames as f64 / started.elapsed().as_secs_f64();

@@ -11,7 +11,7 @@ mod codec_cmd;
 /// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
 /// segmentation, as a distributed actor-learner system over zenoh.
 #[derive(Debug, Parser)]
-#[command(name = "segdoom", version, about, long_about = None)]
+#[command(name = "segdoom", version)]
 struct Cli {
     /// More logging (-v debug, -vv trace); SEGDOOM_LOG=... overrides.
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
