@@ -7,6 +7,8 @@ use std::path::Path;
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
 
+use segdoom_policy::SplitMix64;
+
 use crate::game::{DoomGame, GameConfig};
 use crate::{Result, mask};
 
@@ -21,19 +23,6 @@ pub struct Recording {
     pub steps_per_second: f64,
 }
 
-/// A small deterministic generator for the recording agent's actions.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-}
-
 /// Plays `frames` agent steps with a random agent (seeded) and writes them.
 /// `progress(i)` is called after each frame.
 pub fn record_npz(
@@ -45,7 +34,7 @@ pub fn record_npz(
 ) -> Result<Recording> {
     let (h, w) = (config.height as usize, config.width as usize);
     let mut game = DoomGame::start(config)?;
-    let mut rng = SplitMix(seed);
+    let mut rng = SplitMix64(seed);
     let mut ss = vec![0u8; frames * h * w];
     let mut rgb = vec![0u8; frames * h * w * 3];
     let mut episodes = 1;
@@ -69,8 +58,11 @@ pub fn record_npz(
         i += 1;
         progress(i);
         // Mostly moving forward, like a playing agent, so frames are varied.
-        let action =
-            if rng.next().is_multiple_of(3) { (rng.next() % 18) as usize } else { 9 + (rng.next() % 9) as usize };
+        let action = if rng.next_u64().is_multiple_of(3) {
+            (rng.next_u64() % 18) as usize
+        } else {
+            9 + (rng.next_u64() % 9) as usize
+        };
         game.step(action)?;
     }
     let steps_per_second = frames as f64 / started.elapsed().as_secs_f64();

@@ -28,20 +28,27 @@ pub(crate) fn conv_out(n: u32) -> Option<u32> {
 /// Draws initial weights from its own seeded generator, so the same seed
 /// gives the same network even while other threads use libtorch's global
 /// generator (tch::manual_seed would race with them).
-pub(crate) struct Seeder(u64);
+pub(crate) struct Seeder(SplitMix64);
 
-impl Seeder {
-    fn next_u64(&mut self) -> u64 {
-        // SplitMix64.
+/// SplitMix64: a tiny, fast, seedable generator (Steele, Lea and Flood 2014),
+/// for initial weights and seeded scripted agents.
+#[derive(Debug, Clone)]
+pub struct SplitMix64(pub u64);
+
+impl SplitMix64 {
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         z ^ (z >> 31)
     }
+}
 
+impl Seeder {
     fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        ((self.0.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
     }
 
     /// Standard normal samples (Box-Muller).
@@ -188,7 +195,7 @@ impl Policy {
     /// (deterministic: the same seed gives the same weights).
     pub fn new(spec: NetworkSpec, device: Device, seed: u64) -> Result<Self> {
         spec.validate()?;
-        let seeder = &mut Seeder(seed);
+        let seeder = &mut Seeder(SplitMix64(seed));
         let vs = nn::VarStore::new(device);
         let root = vs.root();
         let width = i64::from(spec.head_width);

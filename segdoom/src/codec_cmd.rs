@@ -183,76 +183,73 @@ fn time_best(repeat: u32, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
-fn mask_row(frames: &Frames, codec: MaskCodec, num_classes: u32, repeat: u32) -> anyhow::Result<Row> {
-    let px = frames.shape.pixels()?;
-    let mut encoded: Vec<Vec<u8>> = vec![Vec::new(); frames.n];
+/// Total encoded bytes and the best encode and decode seconds of one codec
+/// over `pixels` (frames of `frame_len` bytes each).
+fn measure(
+    pixels: &[u8],
+    frame_len: usize,
+    repeat: u32,
+    encode: impl Fn(&[u8], &mut Vec<u8>) -> segdoom_codec::Result<()>,
+    decode: impl Fn(&[u8], &mut [u8]) -> segdoom_codec::Result<()>,
+) -> anyhow::Result<(usize, f64, f64)> {
+    let n = pixels.len() / frame_len;
+    let mut encoded: Vec<Vec<u8>> = vec![Vec::new(); n];
     let mut failure = None;
     let enc_s = time_best(repeat, || {
-        for (f, out) in frames.ss.chunks_exact(px).zip(encoded.iter_mut()) {
+        for (f, out) in pixels.chunks_exact(frame_len).zip(encoded.iter_mut()) {
             out.clear();
-            if let Err(e) = codec.encode(f, frames.shape, num_classes, out) {
+            if let Err(e) = encode(f, out) {
                 failure = Some(e);
             }
         }
     });
     if let Some(e) = failure {
-        bail!("{} cannot encode these frames: {e}", codec.name());
+        bail!("cannot encode these frames: {e}");
     }
     // Decode the way the learner does, into a batch buffer (64 frames, so it
     // is not all in L1), and check the frames after the timed passes.
-    let mut batch = vec![0u8; px * BATCH];
+    let mut batch = vec![0u8; frame_len * BATCH];
     let mut failed = None;
     let dec_s = time_best(repeat, || {
         for (i, e) in encoded.iter().enumerate() {
-            let slot = (i % BATCH) * px;
-            if codec.decode(e, frames.shape, num_classes, &mut batch[slot..slot + px]).is_err() {
+            let slot = (i % BATCH) * frame_len;
+            if decode(e, &mut batch[slot..slot + frame_len]).is_err() {
                 failed = Some(i);
             }
         }
     });
-    let mut out = vec![0u8; px];
-    for (i, (e, f)) in encoded.iter().zip(frames.ss.chunks_exact(px)).enumerate() {
-        if failed.is_some() || codec.decode(e, frames.shape, num_classes, &mut out).is_err() || out != f {
-            bail!("{} did not round-trip frame {}", codec.name(), failed.unwrap_or(i));
+    let mut out = vec![0u8; frame_len];
+    for (i, (e, f)) in encoded.iter().zip(pixels.chunks_exact(frame_len)).enumerate() {
+        if failed.is_some() || decode(e, &mut out).is_err() || out != f {
+            bail!("frame {} did not round-trip", failed.unwrap_or(i));
         }
     }
-    let bytes: usize = encoded.iter().map(Vec::len).sum();
+    Ok((encoded.iter().map(Vec::len).sum(), enc_s, dec_s))
+}
+
+fn mask_row(frames: &Frames, codec: MaskCodec, num_classes: u32, repeat: u32) -> anyhow::Result<Row> {
+    let shape = frames.shape;
+    let (bytes, enc_s, dec_s) = measure(
+        &frames.ss,
+        shape.pixels()?,
+        repeat,
+        |f, out| codec.encode(f, shape, num_classes, out),
+        |e, out| codec.decode(e, shape, num_classes, out),
+    )
+    .with_context(|| format!("mask codec {}", codec.name()))?;
     Ok(row("mask", codec.name().into(), "segdoom", bytes, enc_s, dec_s, frames))
 }
 
 fn image_row(frames: &Frames, codec: ImageCodec, repeat: u32) -> anyhow::Result<Row> {
     let (h, w) = (frames.shape.height, frames.shape.width);
-    let px = frames.shape.pixels()? * 3;
-    let mut encoded: Vec<Vec<u8>> = vec![Vec::new(); frames.n];
-    let mut failure = None;
-    let enc_s = time_best(repeat, || {
-        for (f, out) in frames.rgb.chunks_exact(px).zip(encoded.iter_mut()) {
-            out.clear();
-            if let Err(e) = codec.encode(f, h, w, 3, out) {
-                failure = Some(e);
-            }
-        }
-    });
-    if let Some(e) = failure {
-        bail!("{} cannot encode these frames: {e}", codec.name());
-    }
-    let mut batch = vec![0u8; px * BATCH];
-    let mut failed = None;
-    let dec_s = time_best(repeat, || {
-        for (i, e) in encoded.iter().enumerate() {
-            let slot = (i % BATCH) * px;
-            if codec.decode(e, h, w, 3, &mut batch[slot..slot + px]).is_err() {
-                failed = Some(i);
-            }
-        }
-    });
-    let mut out = vec![0u8; px];
-    for (i, (e, f)) in encoded.iter().zip(frames.rgb.chunks_exact(px)).enumerate() {
-        if failed.is_some() || codec.decode(e, h, w, 3, &mut out).is_err() || out != f {
-            bail!("{} did not round-trip frame {}", codec.name(), failed.unwrap_or(i));
-        }
-    }
-    let bytes: usize = encoded.iter().map(Vec::len).sum();
+    let (bytes, enc_s, dec_s) = measure(
+        &frames.rgb,
+        frames.shape.pixels()? * 3,
+        repeat,
+        |f, out| codec.encode(f, h, w, 3, out),
+        |e, out| codec.decode(e, h, w, 3, out),
+    )
+    .with_context(|| format!("image codec {}", codec.name()))?;
     Ok(row("rgb", codec.name().into(), "segdoom", bytes, enc_s, dec_s, frames))
 }
 

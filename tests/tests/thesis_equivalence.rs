@@ -16,20 +16,15 @@ fn maps_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom")
 }
 
+/// The thesis' numpy `rle()`, as the codec benchmark's anchors run it.
+const ANCHORS: &str = include_str!("../../python/checks/codec_anchors.py");
+
 const PY: &str = r#"
 import numpy as np
+from codec_anchors import thesis_rle
 
 CLASSES = {"ItemFog": 2, "TeleportFog": 3, "BulletPuff": 4, "Blood": 5, "Clip": 6,
            "ShellBox": 7, "Shotgun": 8, "Medikit": 9, "DeadDoomPlayer": 10, "DoomPlayer": 11}
-
-def thesis_rle(inarray):
-    ia = np.asarray(inarray)
-    n = len(ia)
-    y = ia[1:] != ia[:-1]
-    i = np.append(np.where(y), n - 1)
-    z = np.diff(np.append(-1, i))
-    p = np.cumsum(np.append(0, z))[:-1]
-    return z, p, ia[i]
 
 def runs(mask_bytes):
     z, p, v = thesis_rle(np.frombuffer(mask_bytes, dtype=np.uint8))
@@ -46,6 +41,13 @@ def mask(labels_bytes, h, w, labels):
     m[h * 120 // 144:] = 0
     return m.tobytes()
 "#;
+
+/// The reference module, with `codec_anchors` importable beside it.
+fn reference(py: Python<'_>) -> PyResult<Bound<'_, PyModule>> {
+    let anchors = PyModule::from_code(py, &std::ffi::CString::new(ANCHORS)?, c"codec_anchors.py", c"codec_anchors")?;
+    py.import("sys")?.getattr("modules")?.set_item("codec_anchors", anchors)?;
+    PyModule::from_code(py, &std::ffi::CString::new(PY)?, c"ref.py", c"ref")
+}
 
 #[test]
 fn rust_matches_thesis_python_on_real_frames() {
@@ -67,7 +69,7 @@ fn rust_matches_thesis_python_on_real_frames() {
         classes_seen.extend(ours.iter().copied());
         if step % 4 == 0 {
             let (py_mask, py_runs) = segdoom_pyhost::with_python(|py| {
-                let m = PyModule::from_code(py, &std::ffi::CString::new(PY)?, c"ref.py", c"ref")?;
+                let m = reference(py)?;
                 let labels: Vec<(u8, String)> = obs.labels.clone();
                 let mask: Vec<u8> =
                     m.getattr("mask")?.call1((PyBytes::new(py, &obs.labels_buffer), h, w, labels))?.extract()?;
@@ -106,7 +108,7 @@ fn rle_matches_numpy_on_adversarial_masks() {
     for m in masks {
         let r = rle::runs(&m);
         let py: (Vec<i64>, Vec<i64>, Vec<i64>) = segdoom_pyhost::with_python(|py| {
-            let module = PyModule::from_code(py, &std::ffi::CString::new(PY)?, c"ref.py", c"ref")?;
+            let module = reference(py)?;
             module.getattr("runs")?.call1((PyBytes::new(py, &m),))?.extract()
         })
         .expect("python");
