@@ -12,6 +12,7 @@
 //! - [`actions`]: the thesis' 18-action set in its exact order.
 //! - [`mask`]: the 13-class mask from the labels buffer.
 //! - [`record`]: frames of a real deathmatch into an `.npz` file.
+//! - [`reward`]: the thesis reward from game variables, quirks behind `thesis_compat`.
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
@@ -20,6 +21,7 @@ pub mod actions;
 pub mod game;
 pub mod mask;
 pub mod record;
+pub mod reward;
 
 /// Errors of the actor.
 #[derive(Debug, thiserror::Error)]
