@@ -231,30 +231,55 @@ impl DoomGame {
         })?)
     }
 
-    /// The current observation, or `None` between episodes.
-    pub fn observe(&self) -> Result<Option<Observation>> {
+    /// Calls `f(rgb, labels_buffer, labels)` on the current state, reading
+    /// ViZDoom's numpy buffers in place (no copy), or returns `None` between
+    /// episodes. `labels` are `(value, object_name)` in ViZDoom's order.
+    pub fn with_state<R>(&self, f: impl FnOnce(&[u8], &[u8], &[(u8, &str)]) -> R) -> Result<Option<R>> {
+        let (h, w) = (self.config.height as usize, self.config.width as usize);
         Ok(segdoom_pyhost::with_python(|py| {
             let state = self.game.bind(py).call_method0("get_state")?;
             if state.is_none() {
                 return Ok(None);
             }
-            let rgb = buffer_bytes(&state.getattr("screen_buffer")?)?;
-            let labels_buffer = buffer_bytes(&state.getattr("labels_buffer")?)?;
-            let mut labels = Vec::new();
+            let screen = state.getattr("screen_buffer")?;
+            let labels_buffer = state.getattr("labels_buffer")?;
+            let mut labels: Vec<(u8, String)> = Vec::new();
             for l in state.getattr("labels")?.try_iter()? {
                 let l = l?;
-                let value: u8 = l.getattr("value")?.extract()?;
-                labels.push((value, l.getattr("object_name")?.extract()?));
+                labels.push((l.getattr("value")?.extract()?, l.getattr("object_name")?.extract()?));
             }
-            Ok(Some(Observation { rgb, labels_buffer, labels }))
+            let labels: Vec<(u8, &str)> = labels.iter().map(|(v, n)| (*v, n.as_str())).collect();
+            let rgb = pyo3::buffer::PyBuffer::<u8>::get(&screen)?;
+            let lb = pyo3::buffer::PyBuffer::<u8>::get(&labels_buffer)?;
+            let out = with_bytes(&rgb, h * w * 3, |rgb| with_bytes(&lb, h * w, |lb| f(rgb, lb, &labels)))??;
+            Ok(Some(out))
         })?)
+    }
+
+    /// The current observation, copied out, or `None` between episodes.
+    pub fn observe(&self) -> Result<Option<Observation>> {
+        self.with_state(|rgb, lb, labels| Observation {
+            rgb: rgb.to_vec(),
+            labels_buffer: lb.to_vec(),
+            labels: labels.iter().map(|(v, n)| (*v, n.to_string())).collect(),
+        })
     }
 }
 
-/// The bytes of a C-contiguous uint8 numpy array.
-fn buffer_bytes(array: &Bound<'_, PyAny>) -> PyResult<Vec<u8>> {
-    let buf = pyo3::buffer::PyBuffer::<u8>::get(array)?;
-    buf.to_vec(array.py())
+/// Runs `f` on the bytes of a C-contiguous buffer of `len` bytes, in place.
+fn with_bytes<R>(buf: &pyo3::buffer::PyBuffer<u8>, len: usize, f: impl FnOnce(&[u8]) -> R) -> PyResult<R> {
+    if !buf.is_c_contiguous() || buf.len_bytes() != len {
+        return Err(pyo3::exceptions::PyValueError::new_err(format!(
+            "ViZDoom buffer of {} bytes (contiguous: {}), expected {len}: does the resolution match the config?",
+            buf.len_bytes(),
+            buf.is_c_contiguous()
+        )));
+    }
+    // SAFETY: the buffer is C-contiguous with `len` bytes, and stays alive
+    // and unmodified for the call: we hold the GIL and the PyBuffer, and
+    // ViZDoom only writes new states on `make_action`, which needs the GIL.
+    let bytes = unsafe { std::slice::from_raw_parts(buf.buf_ptr() as *const u8, len) };
+    Ok(f(bytes))
 }
 
 impl Drop for DoomGame {

@@ -48,13 +48,15 @@ pub fn record_npz(
         if game.respawn_if_dead()? {
             continue;
         }
-        let Some(obs) = game.observe()? else {
+        let (ss_out, rgb_out) = (&mut ss[i * h * w..(i + 1) * h * w], &mut rgb[i * h * w * 3..(i + 1) * h * w * 3]);
+        let seen = game.with_state(|frame, labels_buffer, labels| {
+            mask::build_mask(labels_buffer, w, labels, ss_out);
+            rgb_out.copy_from_slice(frame);
+        })?;
+        if seen.is_none() {
             game.step(9)?;
             continue;
-        };
-        let labels: Vec<(u8, &str)> = obs.labels.iter().map(|(v, n)| (*v, n.as_str())).collect();
-        mask::build_mask(&obs.labels_buffer, w, &labels, &mut ss[i * h * w..(i + 1) * h * w]);
-        rgb[i * h * w * 3..(i + 1) * h * w * 3].copy_from_slice(&obs.rgb);
+        }
         i += 1;
         progress(i);
         // Mostly moving forward, like a playing agent, so frames are varied.

@@ -63,9 +63,15 @@ fn rust_matches_thesis_python_on_real_frames() {
             continue;
         }
         let Some(obs) = game.observe().expect("observe") else { break };
-        let labels: Vec<(u8, &str)> = obs.labels.iter().map(|(v, n)| (*v, n.as_str())).collect();
-        let mut ours = vec![0u8; h * w];
-        build_mask(&obs.labels_buffer, w, &labels, &mut ours);
+        // The production path: the mask built from ViZDoom's buffer in place.
+        let ours = game
+            .with_state(|_, labels_buffer, labels| {
+                let mut m = vec![0u8; h * w];
+                build_mask(labels_buffer, w, labels, &mut m);
+                m
+            })
+            .expect("state")
+            .expect("a state");
         classes_seen.extend(ours.iter().copied());
         if step % 4 == 0 {
             let (py_mask, py_runs) = segdoom_pyhost::with_python(|py| {
