@@ -117,7 +117,8 @@ impl DoomGame {
     /// Starts an engine for `config` (headless).
     pub fn start(config: GameConfig) -> Result<Self> {
         config.validate()?;
-        let (game, buttons) = segdoom_pyhost::with_python(|py| {
+        // Serialized: engines started from several threads import vizdoom.
+        let (game, buttons) = segdoom_pyhost::with_python_serialized(|py| {
             let vzd = py.import("vizdoom")?;
             let game = vzd.getattr("DoomGame")?.call0()?;
             let wad = match &config.wad {

@@ -9,6 +9,7 @@
 //! # Layout
 //! - [`game`]: [`game::GameConfig`] (the thesis game, DESIGN.md section 5) and
 //!   [`game::DoomGame`], one engine instance.
+//! - [`gym`]: any Gymnasium environment with discrete actions and Box observations.
 //! - [`actions`]: the thesis' 18-action set in its exact order.
 //! - [`mask`]: the 13-class mask from the labels buffer.
 //! - [`record`]: frames of a real deathmatch into an `.npz` file.
@@ -19,6 +20,7 @@
 
 pub mod actions;
 pub mod game;
+pub mod gym;
 pub mod mask;
 pub mod record;
 pub mod reward;

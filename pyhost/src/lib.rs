@@ -12,6 +12,7 @@
 //! # Layout
 //! - [`init`]: one-time interpreter set-up; every entry point calls it.
 //! - [`with_python`]: run a closure holding the GIL, after [`init`].
+//! - [`with_python_serialized`]: the same, one caller at a time (imports).
 //! - [`site_packages`]: which directory is used.
 
 // Tests may panic on failure; library code may not.
@@ -125,6 +126,18 @@ fn keep_thread_state() {
             }
         }
     });
+}
+
+/// Like [`with_python`], but one caller at a time across the process: for
+/// work that imports packages. Two threads importing the same package at once
+/// can see it half-initialised (seen: gymnasium's "partially initialized
+/// module" when two environments were made together), because the GIL is
+/// released during imports. The lock is taken before the GIL, never while
+/// holding it, so it cannot deadlock with the GIL.
+pub fn with_python_serialized<R>(f: impl for<'py> FnOnce(Python<'py>) -> PyResult<R>) -> Result<R> {
+    static IMPORTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = IMPORTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    with_python(f)
 }
 
 /// Runs `f` with the GIL held, after [`init`].

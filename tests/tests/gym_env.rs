@@ -1,0 +1,37 @@
+//! Gymnasium environments through the embedded interpreter.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use segdoom_actor::gym::GymEnv;
+
+#[test]
+fn cartpole_episodes_run_and_end() {
+    let mut env = GymEnv::make("CartPole-v1").expect("CartPole-v1");
+    assert_eq!((env.obs_dim(), env.num_actions()), (4, 2));
+    let first = env.reset(Some(7)).expect("reset");
+    assert_eq!(first.len(), 4);
+    assert_eq!(env.reset(Some(7)).expect("reset"), first, "seeded resets repeat");
+    // Always pushing left ends an episode within a few dozen steps.
+    let mut steps = 0;
+    loop {
+        let s = env.step(0).expect("step");
+        steps += 1;
+        assert_eq!(s.reward, 1.0);
+        if s.terminated || s.truncated {
+            assert!(s.terminated, "pole falls before the 500-step limit");
+            break;
+        }
+        assert!(steps < 500);
+    }
+    assert!(steps > 5, "{steps}");
+    assert!(env.step(2).is_err(), "action out of range");
+}
+
+#[test]
+fn unsupported_spaces_and_ids_are_errors() {
+    // Pendulum has a continuous (Box) action space.
+    let err = GymEnv::make("Pendulum-v1").err().expect("continuous actions rejected");
+    assert!(err.to_string().contains("not Discrete"), "{err}");
+    let err = GymEnv::make("NoSuchEnv-v0").err().expect("unknown id");
+    assert!(err.to_string().contains("NoSuchEnv"), "{err}");
+}
