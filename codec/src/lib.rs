@@ -235,11 +235,22 @@ impl MaskCodec {
             )));
         }
         check_classes(self.name(), num_classes)?;
-        check_ids(self.name(), mask, num_classes)?;
+        let name = self.name();
         match self {
-            Self::Raw => out.extend_from_slice(mask),
-            Self::Rle => rle::encode(mask, out),
-            Self::Rle4 => rle::encode4(mask, num_classes, out)?,
+            Self::Raw => {
+                check_ids(name, mask, num_classes)?;
+                out.extend_from_slice(mask);
+            }
+            Self::Rle => {
+                check_ids(name, mask, num_classes)?;
+                rle::encode(mask, out);
+            }
+            Self::Rle4 => {
+                check_ids(name, mask, num_classes)?;
+                rle::encode4(mask, num_classes, out)?;
+            }
+            // segv1 checks ids as it goes: every pixel is either a copy of an
+            // already checked pixel above it or part of a literal run.
             Self::Segv1 => segv1::encode(mask, shape.width as usize, num_classes, out)?,
         }
         Ok(())

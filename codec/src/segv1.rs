@@ -28,10 +28,27 @@ use crate::{CodecError, Result, varint};
 const CODEC: &str = "segv1";
 
 /// Length of the longest prefix of `a` equal to the same prefix of `b`.
+///
+/// This scan is most of the encoder's time (it touches every copied pixel),
+/// so it compares 32-byte blocks as fixed-size arrays, which the compiler
+/// turns into a few vector compares with no bounds checks, and only looks for
+/// the exact byte inside the first block that differs.
 #[inline]
 fn common_prefix(a: &[u8], b: &[u8]) -> usize {
+    const BLOCK: usize = 32;
     let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
     let mut i = 0;
+    for (ca, cb) in a.chunks_exact(BLOCK).zip(b.chunks_exact(BLOCK)) {
+        let (ca, cb): (&[u8; BLOCK], &[u8; BLOCK]) = match (ca.try_into(), cb.try_into()) {
+            (Ok(x), Ok(y)) => (x, y),
+            _ => break,
+        };
+        if ca != cb {
+            break;
+        }
+        i += BLOCK;
+    }
     while i + 8 <= n {
         let x = u64::from_le_bytes(a[i..i + 8].try_into().unwrap_or_default())
             ^ u64::from_le_bytes(b[i..i + 8].try_into().unwrap_or_default());
@@ -90,7 +107,7 @@ fn put_run(out: &mut Vec<u8>, value: u8, len: usize) {
     }
 }
 
-/// Encodes `mask` (validated by the caller: shape and ids).
+/// Encodes `mask` (shape validated by the caller), checking ids on the way.
 pub(crate) fn encode(mask: &[u8], width: usize, num_classes: u32, out: &mut Vec<u8>) -> Result<()> {
     if num_classes > 16 {
         return Err(CodecError::Classes { codec: CODEC, num_classes, why: "values are packed in 4 bits" });
@@ -110,6 +127,11 @@ pub(crate) fn encode(mask: &[u8], width: usize, num_classes: u32, out: &mut Vec<
             end += 1;
         }
         let lit = &mask[pos..end];
+        // The only check the ids need (see MaskCodec::encode): copies repeat
+        // checked pixels, and the first row's copies are zeros.
+        if let Some(&id) = lit.iter().find(|&&v| u32::from(v) >= num_classes) {
+            return Err(CodecError::ClassOutOfRange { codec: CODEC, id: id.into(), num_classes });
+        }
         let count = 1 + lit.windows(2).filter(|w| w[0] != w[1]).count();
         varint::put(out, (copy as u64) << 1 | u64::from(count > 1));
         if count > 1 {
