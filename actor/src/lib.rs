@@ -12,6 +12,7 @@
 //! - [`gym`]: any Gymnasium environment with discrete actions and Box observations.
 //! - [`actions`]: the thesis' 18-action set in its exact order.
 //! - [`mask`]: the 13-class mask from the labels buffer.
+//! - [`obs`]: the four representations (RGB, SS, RGB+SS, SS(k)) and their wire frames.
 //! - [`record`]: frames of a real deathmatch into an `.npz` file.
 //! - [`reward`]: the thesis reward from game variables, quirks behind `thesis_compat`.
 
@@ -22,6 +23,7 @@ pub mod actions;
 pub mod game;
 pub mod gym;
 pub mod mask;
+pub mod obs;
 pub mod record;
 pub mod reward;
 
