@@ -276,9 +276,11 @@ fn with_bytes<R>(buf: &pyo3::buffer::PyBuffer<u8>, len: usize, f: impl FnOnce(&[
             buf.is_c_contiguous()
         )));
     }
-    // SAFETY: the buffer is C-contiguous with `len` bytes, and stays alive
-    // and unmodified for the call: we hold the GIL and the PyBuffer, and
-    // ViZDoom only writes new states on `make_action`, which needs the GIL.
+    // SAFETY: the buffer is C-contiguous with `len` bytes and stays alive
+    // for the call (we hold the PyBuffer). Nothing writes it meanwhile: the
+    // state's arrays are fresh copies owned by this GameState, and the only
+    // call that renders (`step`, needing `&mut DoomGame`) cannot run while
+    // `with_state` borrows the game.
     let bytes = unsafe { std::slice::from_raw_parts(buf.buf_ptr() as *const u8, len) };
     Ok(f(bytes))
 }

@@ -48,6 +48,10 @@ impl GymEnv {
                 return Ok(Err(format!("{id}: observation space {observation_space} is not a Box")));
             }
             let n: usize = action_space.getattr("n")?.extract()?;
+            let start: i64 = action_space.getattr("start")?.extract()?;
+            if start != 0 {
+                return Ok(Err(format!("{id}: Discrete actions starting at {start} are not supported (only 0..n)")));
+            }
             let shape: Vec<usize> = observation_space.getattr("shape")?.extract()?;
             Ok(Ok((env.unbind(), n, shape.iter().product::<usize>())))
         })?;

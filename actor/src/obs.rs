@@ -81,6 +81,10 @@ pub fn assemble(representation: Representation, rgb: &[u8], stack: &FrameStack, 
             3 * plane
         )));
     }
+    let needs_masks = !matches!(representation, Representation::Rgb | Representation::Vector);
+    if needs_masks && stack.iter().next().is_none() {
+        return Err(Error::Config(format!("{representation:?} needs a mask: push one into the stack first")));
+    }
     let mut offset = 0;
     if representation_has_rgb(representation) {
         // HWC -> CHW.
@@ -192,5 +196,7 @@ mod tests {
         assert!(assemble(Representation::RgbSs, &[0; 12], &stack, &mut [0; 15]).is_err());
         assert!(assemble(Representation::RgbSs, &[0; 9], &stack, &mut [0; 16]).is_err());
         assert!(assemble(Representation::RgbSs, &[0; 12], &stack, &mut [0; 16]).is_ok());
+        let empty = FrameStack::new(1);
+        assert!(assemble(Representation::Ss, &[], &empty, &mut [0; 4]).is_err(), "no stale mask bytes");
     }
 }

@@ -2,16 +2,23 @@
 //! variables, with the original code's three quirks behind `thesis_compat`.
 //!
 //! Per agent step: frag +1, death -1, health +0.02 per HP gained and -0.01 per
-//! HP lost, ammo +0.02 per unit gained and -0.01 per unit spent (each of the
-//! ten ammo types on its own, summed), damage dealt +0.01 per HP, movement
-//! +0.00005 when the (x, y) displacement since the last step exceeds 3 map
-//! units, else -0.0025 (thesis: 3 units suits frame skip 4, since a Doom
-//! player accelerates at most 1.5625 units/tic^2).
+//! HP lost (health read as `max(HEALTH, 0)`: a dead player's HEALTH can be
+//! -999900), ammo +0.02 per unit gained and -0.01 per unit spent, damage dealt
+//! +0.01 per HP, movement +0.00005 when the (x, y) displacement since the last
+//! step exceeds 3 map units, else -0.0025 (thesis: 3 units suits frame skip 4,
+//! since a Doom player accelerates at most 1.5625 units/tic^2).
+//!
+//! Ammo: ViZDoom's AMMO0..AMMO9 are per weapon *slot*, and report the ammo of
+//! the slot's weapon whether or not the player owns it, so bullets appear in
+//! AMMO2 and AMMO4 and cells in AMMO6 and AMMO7. We count each ammo type once
+//! (slots 2, 3, 5, 6: bullets, shells, rockets, cells), gains and losses
+//! separately. The original code instead summed the changes of the slots of
+//! owned weapons (WEAPON0..9) and paid the net; `thesis_compat` does that.
 //!
 //! The quirks, reproduced only with `thesis_compat = true`:
-//! 1. health is not reset on respawn, so the step after a death pays about
-//!    +2.0 for the respawn's 100 HP (fixed: respawning resets the health,
-//!    ammo and position baselines to the respawned player);
+//! 1. health is not reset on respawn, so the step after a death pays +2.0 for
+//!    the respawn's 100 HP (fixed: respawning resets the health baseline too,
+//!    not only the ammo and position ones);
 //! 2. ViZDoom does not reset DAMAGECOUNT between episodes while the original
 //!    code started every episode from 0, so the first step of later episodes
 //!    pays for all earlier damage (fixed: the baseline is read at the start);
@@ -23,8 +30,11 @@
 
 use serde::Deserialize;
 
-/// Number of ViZDoom ammo variables (AMMO0..AMMO9).
+/// Number of ViZDoom ammo (and weapon) variables: AMMO0..AMMO9.
 pub const AMMO_TYPES: usize = 10;
+
+/// One slot per ammo type: bullets (pistol), shells, rockets, cells (plasma).
+const AMMO_TYPE_SLOTS: [usize; 4] = [2, 3, 5, 6];
 
 /// The game variables the reward reads, after a step.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -37,8 +47,10 @@ pub struct Vars {
     pub health: f64,
     /// DAMAGECOUNT (damage dealt to others).
     pub damage_count: f64,
-    /// AMMO0..AMMO9.
+    /// AMMO0..AMMO9 (per weapon slot).
     pub ammo: [f64; AMMO_TYPES],
+    /// WEAPON0..WEAPON9: 1 when the weapon of that slot is owned.
+    pub weapons: [f64; AMMO_TYPES],
     /// POSITION_X.
     pub x: f64,
     /// POSITION_Y.
@@ -165,14 +177,15 @@ impl RewardShaper {
     /// health, pistol ammo, a new position) are not the agent's doing and pay
     /// nothing; frags, deaths and damage keep counting.
     pub fn respawned(&mut self, after: &Vars) {
-        if self.config.thesis_compat {
-            // Quirk 1: nothing is reset, the next step pays for the new health.
-            return;
-        }
-        self.last.health = after.health;
+        // The original code reset the ammo and position baselines on respawn,
+        // but not the health one.
         self.last.ammo = after.ammo;
+        self.last.weapons = after.weapons;
         self.last.x = after.x;
         self.last.y = after.y;
+        if !self.config.thesis_compat {
+            self.last.health = after.health;
+        }
     }
 
     /// The reward for the step that led to `now`.
@@ -185,12 +198,18 @@ impl RewardShaper {
             return Breakdown { frag: frags, ..Breakdown::default() };
         }
         let signed = |delta: f64, up: f64, down: f64| if delta >= 0.0 { up * delta } else { down * -delta };
-        let ammo = now.ammo.iter().zip(&last.ammo).map(|(n, l)| signed(n - l, c.ammo_gained, c.ammo_spent)).sum();
+        let ammo = if c.thesis_compat {
+            let net: f64 = (0..AMMO_TYPES).map(|i| (now.ammo[i] - last.ammo[i]) * now.weapons[i]).sum();
+            signed(net, c.ammo_gained, c.ammo_spent)
+        } else {
+            AMMO_TYPE_SLOTS.iter().map(|&i| signed(now.ammo[i] - last.ammo[i], c.ammo_gained, c.ammo_spent)).sum()
+        };
         let displacement = (now.x - last.x).hypot(now.y - last.y);
+        let health = |v: &Vars| v.health.max(0.0);
         Breakdown {
             frag: c.frag * frags,
             death: c.death * (now.deaths - last.deaths),
-            health: signed(now.health - last.health, c.health_gained, c.health_lost),
+            health: signed(health(now) - health(&last), c.health_gained, c.health_lost),
             ammo,
             damage: c.damage * (now.damage_count - last.damage_count),
             movement: if displacement > c.move_threshold { c.moved } else { c.stood_still },
@@ -206,11 +225,17 @@ mod tests {
         (a - b).abs() < 1e-12
     }
 
+    /// Pistol and shotgun owned; bullets show in slots 2 and 4 as in ViZDoom.
     fn start() -> Vars {
         let mut ammo = [0.0; AMMO_TYPES];
-        ammo[1] = 50.0; // bullets
-        ammo[3] = 8.0; // shells
-        Vars { health: 100.0, ammo, ..Vars::default() }
+        ammo[2] = 50.0;
+        ammo[4] = 50.0;
+        ammo[3] = 8.0;
+        let mut weapons = [0.0; AMMO_TYPES];
+        weapons[1] = 1.0;
+        weapons[2] = 1.0;
+        weapons[3] = 1.0;
+        Vars { health: 100.0, ammo, weapons, ..Vars::default() }
     }
 
     #[test]
@@ -236,19 +261,27 @@ mod tests {
 
     #[test]
     fn ammo_gained_and_spent_in_the_same_step() {
-        let mut s = RewardShaper::new(RewardConfig::default(), &start());
-        let mut v = start();
-        v.ammo[1] += 10.0; // picked up a clip
-        v.ammo[3] -= 1.0; // and fired a shell
-        let b = s.step(&v);
-        assert!(close(b.ammo, 10.0 * 0.02 - 0.01), "{b:?}");
+        for compat in [false, true] {
+            let config = RewardConfig { thesis_compat: compat, ..RewardConfig::default() };
+            let mut s = RewardShaper::new(config, &start());
+            let mut v = start();
+            // Picked up a clip (+10 bullets, seen in slots 2 and 4) and fired a shell.
+            v.ammo[2] += 10.0;
+            v.ammo[4] += 10.0;
+            v.ammo[3] -= 1.0;
+            let b = s.step(&v);
+            // Fixed: each type once, gains and losses apart. Compat: the net
+            // change over owned slots (no chaingun, so slot 4 is not counted).
+            let want = if compat { 9.0 * 0.02 } else { 10.0 * 0.02 - 0.01 };
+            assert!(close(b.ammo, want), "compat {compat}: {b:?}");
+        }
     }
 
     fn death_and_respawn(compat: bool) -> (f64, f64) {
         let config = RewardConfig { thesis_compat: compat, ..RewardConfig::default() };
         let mut s = RewardShaper::new(config, &start());
         let mut v = start();
-        v.health = -20.0; // killed: 120 HP lost
+        v.health = -999_900.0; // killed (ViZDoom's HEALTH of a telefragged player)
         v.deaths = 1.0;
         let death_step = s.step(&v).total();
         // Respawn: full health, pistol ammo, another place.
@@ -262,13 +295,14 @@ mod tests {
 
     #[test]
     fn death_then_respawn() {
+        // Health counts down to 0 only: 100 HP lost.
         let (death, after) = death_and_respawn(false);
-        assert!(close(death, -1.0 - 1.2 - 0.0025), "{death}");
+        assert!(close(death, -1.0 - 1.0 - 0.0025), "{death}");
         assert!(close(after, -0.0025), "fixed: the respawn pays nothing, {after}");
         let (death, after) = death_and_respawn(true);
-        assert!(close(death, -1.0 - 1.2 - 0.0025));
-        // Quirk 1: +0.02 * 120 HP for the respawn, plus the teleport counts as moving.
-        assert!(close(after, 2.4 + 0.00005), "compat {after}");
+        assert!(close(death, -1.0 - 1.0 - 0.0025));
+        // Quirk 1: +0.02 * 100 HP for the respawn (the thesis' +2.0).
+        assert!(close(after, 2.0 - 0.0025), "compat {after}");
     }
 
     #[test]

@@ -136,6 +136,15 @@ fn keep_thread_state() {
 /// holding it, so it cannot deadlock with the GIL.
 pub fn with_python_serialized<R>(f: impl for<'py> FnOnce(Python<'py>) -> PyResult<R>) -> Result<R> {
     static IMPORTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    init()?;
+    // SAFETY: the interpreter is initialised; PyGILState_Check only reads
+    // this thread's state.
+    if unsafe { pyo3::ffi::PyGILState_Check() } != 0 {
+        return Err(Error::Python(
+            "with_python_serialized called while holding the GIL (it would deadlock): call it outside with_python"
+                .into(),
+        ));
+    }
     let _one_at_a_time = IMPORTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     with_python(f)
 }
