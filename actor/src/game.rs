@@ -232,6 +232,30 @@ impl DoomGame {
         })?)
     }
 
+    /// The game variables the reward reads, right now.
+    pub fn vars(&self) -> Result<crate::reward::Vars> {
+        Ok(segdoom_pyhost::with_python(|py| {
+            let g = self.game.bind(py);
+            let gv = py.import("vizdoom")?.getattr("GameVariable")?;
+            let get =
+                |name: &str| -> PyResult<f64> { g.call_method1("get_game_variable", (gv.getattr(name)?,))?.extract() };
+            let mut v = crate::reward::Vars {
+                frags: get("FRAGCOUNT")?,
+                deaths: get("DEATHCOUNT")?,
+                health: get("HEALTH")?,
+                damage_count: get("DAMAGECOUNT")?,
+                x: get("POSITION_X")?,
+                y: get("POSITION_Y")?,
+                ..Default::default()
+            };
+            for i in 0..crate::reward::AMMO_TYPES {
+                v.ammo[i] = get(&format!("AMMO{i}"))?;
+                v.weapons[i] = get(&format!("WEAPON{i}"))?;
+            }
+            Ok(v)
+        })?)
+    }
+
     /// Calls `f(rgb, labels_buffer, labels)` on the current state, reading
     /// ViZDoom's numpy buffers in place (no copy), or returns `None` between
     /// episodes. `labels` are `(value, object_name)` in ViZDoom's order.
