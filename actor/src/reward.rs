@@ -225,6 +225,10 @@ mod tests {
         (a - b).abs() < 1e-12
     }
 
+    fn shaper(compat: bool) -> RewardShaper {
+        RewardShaper::new(RewardConfig { thesis_compat: compat, ..RewardConfig::default() }, &start())
+    }
+
     /// Pistol and shotgun owned; bullets show in slots 2 and 4 as in ViZDoom.
     fn start() -> Vars {
         let mut ammo = [0.0; AMMO_TYPES];
@@ -262,8 +266,7 @@ mod tests {
     #[test]
     fn ammo_gained_and_spent_in_the_same_step() {
         for compat in [false, true] {
-            let config = RewardConfig { thesis_compat: compat, ..RewardConfig::default() };
-            let mut s = RewardShaper::new(config, &start());
+            let mut s = shaper(compat);
             let mut v = start();
             // Picked up a clip (+10 bullets, seen in slots 2 and 4) and fired a shell.
             v.ammo[2] += 10.0;
@@ -278,8 +281,7 @@ mod tests {
     }
 
     fn death_and_respawn(compat: bool) -> (f64, f64) {
-        let config = RewardConfig { thesis_compat: compat, ..RewardConfig::default() };
-        let mut s = RewardShaper::new(config, &start());
+        let mut s = shaper(compat);
         let mut v = start();
         v.health = -999_900.0; // killed (ViZDoom's HEALTH of a telefragged player)
         v.deaths = 1.0;
@@ -308,8 +310,7 @@ mod tests {
     #[test]
     fn damage_count_across_an_episode_boundary() {
         for compat in [false, true] {
-            let config = RewardConfig { thesis_compat: compat, ..RewardConfig::default() };
-            let mut s = RewardShaper::new(config, &start());
+            let mut s = shaper(compat);
             let mut v = start();
             v.damage_count = 300.0;
             s.step(&v);

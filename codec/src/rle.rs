@@ -15,7 +15,8 @@
 //! the low nibble; an odd count leaves the last high nibble zero. Needs at most
 //! 16 classes.
 
-use crate::{CodecError, MaskShape, Result, varint};
+use crate::varint::{self, VarintError};
+use crate::{CodecError, MaskShape, Result};
 
 /// Runs of a flattened mask as the thesis' numpy code returns them:
 /// `(lengths, starts, values)`.
@@ -194,13 +195,10 @@ fn read_count(
     body: impl Fn(usize) -> usize,
 ) -> Result<(usize, usize)> {
     let mut pos = 0;
-    let Some(count) = varint::get(data, &mut pos) else {
-        return Err(if data.len() >= 5 {
-            bad_length(codec, data.len(), shape, "run count varint longer than 5 bytes")
-        } else {
-            CodecError::Truncated { codec, offset: data.len(), len: data.len() }
-        });
-    };
+    let count = varint::get(data, &mut pos).map_err(|e| match e {
+        VarintError::TooLong => bad_length(codec, data.len(), shape, "run count varint longer than 5 bytes"),
+        VarintError::Truncated => CodecError::Truncated { codec, offset: data.len(), len: data.len() },
+    })?;
     if count == 0 || count > pixels as u64 {
         return Err(bad_length(codec, data.len(), shape, "run count is 0 or above the pixel count"));
     }

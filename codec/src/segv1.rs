@@ -23,7 +23,8 @@
 //! The stream ends exactly when the frame is full; data that stops early or
 //! runs past the frame is an error. Values are 4 bits, so at most 16 classes.
 
-use crate::{CodecError, Result, varint};
+use crate::varint::{self, VarintError};
+use crate::{CodecError, Result};
 
 const CODEC: &str = "segv1";
 
@@ -184,14 +185,12 @@ fn malformed(data: &[u8], width: usize, n: usize, why: &'static str) -> CodecErr
     }
 }
 
-/// Reads a varint, telling a stream that ends inside it from an over-long one.
+/// Reads a varint as a codec error.
 fn read_varint(data: &[u8], i: &mut usize, width: usize, n: usize) -> Result<u64> {
-    let start = *i;
-    match varint::get(data, i) {
-        Some(v) => Ok(v),
-        None if data.len() - start >= 5 => Err(malformed(data, width, n, "varint longer than 5 bytes")),
-        None => Err(truncated(data, data.len())),
-    }
+    varint::get(data, i).map_err(|e| match e {
+        VarintError::TooLong => malformed(data, width, n, "varint longer than 5 bytes"),
+        VarintError::Truncated => truncated(data, data.len()),
+    })
 }
 
 /// Decodes into `out` (exactly the frame's pixels).

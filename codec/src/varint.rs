@@ -10,20 +10,28 @@ pub(crate) fn put(out: &mut Vec<u8>, mut v: u64) {
     out.push(v as u8);
 }
 
-/// Reads a varint at `*pos`, advancing it. `None` if truncated or longer than
-/// 5 bytes (values above `u32::MAX` never occur in a valid frame).
+/// Why a varint could not be read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum VarintError {
+    /// The data ends inside the varint.
+    Truncated,
+    /// More than 5 bytes: no valid frame holds a value above `u32::MAX`.
+    TooLong,
+}
+
+/// Reads a varint at `*pos`, advancing it.
 #[inline]
-pub(crate) fn get(data: &[u8], pos: &mut usize) -> Option<u64> {
+pub(crate) fn get(data: &[u8], pos: &mut usize) -> Result<u64, VarintError> {
     let mut v = 0u64;
     for shift in (0..35).step_by(7) {
-        let byte = *data.get(*pos)?;
+        let byte = *data.get(*pos).ok_or(VarintError::Truncated)?;
         *pos += 1;
         v |= u64::from(byte & 0x7f) << shift;
         if byte & 0x80 == 0 {
-            return Some(v);
+            return Ok(v);
         }
     }
-    None
+    Err(VarintError::TooLong)
 }
 
 #[cfg(test)]
@@ -34,12 +42,12 @@ mod tests {
             let mut buf = Vec::new();
             super::put(&mut buf, v);
             let mut pos = 0;
-            assert_eq!(super::get(&buf, &mut pos), Some(v));
+            assert_eq!(super::get(&buf, &mut pos), Ok(v));
             assert_eq!(pos, buf.len());
             let mut pos = 0;
-            assert_eq!(super::get(&buf[..buf.len() - 1], &mut pos), None, "truncated {v}");
+            assert_eq!(super::get(&buf[..buf.len() - 1], &mut pos), Err(super::VarintError::Truncated), "{v}");
         }
         let mut pos = 0;
-        assert_eq!(super::get(&[0xff; 6], &mut pos), None, "overlong");
+        assert_eq!(super::get(&[0xff; 6], &mut pos), Err(super::VarintError::TooLong));
     }
 }

@@ -10,7 +10,7 @@
 //! action head and 1 for the value head; zero biases; batch norm at weight 1,
 //! bias 0.
 
-use tch::nn::{self, Module};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use crate::spec::{NetworkSpec, Representation};
@@ -283,13 +283,6 @@ pub fn log_prob(logits: &Tensor, actions: &Tensor) -> Tensor {
 pub fn entropy(logits: &Tensor) -> Tensor {
     let log_p = logits.log_softmax(-1, Kind::Float);
     -(log_p.exp() * log_p).sum_dim_intlist([-1i64].as_slice(), false, Kind::Float)
-}
-
-impl Module for Policy {
-    /// Eval-mode logits (for `tch` helpers that take a `Module`).
-    fn forward(&self, xs: &Tensor) -> Tensor {
-        self.forward_t(xs, false).logits
-    }
 }
 
 #[cfg(test)]
