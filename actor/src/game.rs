@@ -7,11 +7,71 @@ use pyo3::prelude::*;
 use pyo3::types::PyList;
 use serde::Deserialize;
 
+use crate::reward::Vars;
 use crate::{Error, Result, actions};
 
 /// The thesis game arguments.
 pub const THESIS_GAME_ARGS: &str = "-host 1 -deathmatch +viz_nocheat 0 +cl_run 1 +name AGENT +colorset 0 \
      +sv_forcerespawn 1 +sv_respawnprotect 1 +sv_nocrouch 1 +sv_noexit 1";
+
+/// The game variables segdoom reads every step, in this order: the reward's
+/// and the analyses' (DESIGN.md section 5). They come with each state as one
+/// array (`set_available_game_variables`), so a step reads them in one go.
+pub const VARIABLES: [&str; 30] = [
+    "FRAGCOUNT",
+    "DEATHCOUNT",
+    "HEALTH",
+    "ARMOR",
+    "DAMAGECOUNT",
+    "SELECTED_WEAPON",
+    "SELECTED_WEAPON_AMMO",
+    "POSITION_X",
+    "POSITION_Y",
+    "ANGLE",
+    "AMMO0",
+    "AMMO1",
+    "AMMO2",
+    "AMMO3",
+    "AMMO4",
+    "AMMO5",
+    "AMMO6",
+    "AMMO7",
+    "AMMO8",
+    "AMMO9",
+    "WEAPON0",
+    "WEAPON1",
+    "WEAPON2",
+    "WEAPON3",
+    "WEAPON4",
+    "WEAPON5",
+    "WEAPON6",
+    "WEAPON7",
+    "WEAPON8",
+    "WEAPON9",
+];
+
+/// [`Vars`] from values in the order of [`VARIABLES`].
+pub fn vars_from(values: &[f64]) -> Result<Vars> {
+    if values.len() != VARIABLES.len() {
+        return Err(Error::Config(format!("{} game variables, expected {}", values.len(), VARIABLES.len())));
+    }
+    let mut v = Vars {
+        frags: values[0],
+        deaths: values[1],
+        health: values[2],
+        armor: values[3],
+        damage_count: values[4],
+        selected_weapon: values[5],
+        selected_weapon_ammo: values[6],
+        x: values[7],
+        y: values[8],
+        angle: values[9],
+        ..Vars::default()
+    };
+    v.ammo.copy_from_slice(&values[10..20]);
+    v.weapons.copy_from_slice(&values[20..30]);
+    Ok(v)
+}
 
 /// How to run the game. Defaults are the thesis values.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -106,6 +166,19 @@ pub struct Observation {
     pub labels: Vec<(u8, String)>,
 }
 
+/// The current state, borrowed from ViZDoom's buffers.
+#[derive(Debug, Clone, Copy)]
+pub struct State<'a> {
+    /// RGB24 pixels, H x W x 3.
+    pub rgb: &'a [u8],
+    /// The labels buffer, H x W.
+    pub labels_buffer: &'a [u8],
+    /// `(value, object_name)` of every visible object, in ViZDoom's order.
+    pub labels: &'a [(u8, &'a str)],
+    /// The game variables of this state.
+    pub vars: Vars,
+}
+
 /// A running engine.
 pub struct DoomGame {
     game: Py<PyAny>,
@@ -155,6 +228,10 @@ impl DoomGame {
             game.call_method1("set_episode_timeout", (config.episode_timeout,))?;
             game.call_method1("set_death_penalty", (0.0,))?;
             game.call_method1("set_living_reward", (0.0,))?;
+            let gv = vzd.getattr("GameVariable")?;
+            for v in VARIABLES {
+                game.call_method1("add_available_game_variable", (gv.getattr(v)?,))?;
+            }
             let button = vzd.getattr("Button")?;
             for b in actions::BUTTONS {
                 game.call_method1("add_available_button", (button.getattr(b)?,))?;
@@ -232,36 +309,30 @@ impl DoomGame {
         })?)
     }
 
-    /// The game variables the reward reads, right now.
-    pub fn vars(&self) -> Result<crate::reward::Vars> {
-        Ok(segdoom_pyhost::with_python(|py| {
+    /// The game variables right now, one engine call each: for the moments
+    /// without a state (an episode just ended) and right after a respawn.
+    pub fn vars(&self) -> Result<Vars> {
+        let values = segdoom_pyhost::with_python(|py| {
             let g = self.game.bind(py);
             let gv = py.import("vizdoom")?.getattr("GameVariable")?;
-            let get =
-                |name: &str| -> PyResult<f64> { g.call_method1("get_game_variable", (gv.getattr(name)?,))?.extract() };
-            let mut v = crate::reward::Vars {
-                frags: get("FRAGCOUNT")?,
-                deaths: get("DEATHCOUNT")?,
-                health: get("HEALTH")?,
-                damage_count: get("DAMAGECOUNT")?,
-                x: get("POSITION_X")?,
-                y: get("POSITION_Y")?,
-                ..Default::default()
-            };
-            for i in 0..crate::reward::AMMO_TYPES {
-                v.ammo[i] = get(&format!("AMMO{i}"))?;
-                v.weapons[i] = get(&format!("WEAPON{i}"))?;
-            }
-            Ok(v)
-        })?)
+            VARIABLES
+                .iter()
+                .map(|name| g.call_method1("get_game_variable", (gv.getattr(*name)?,))?.extract())
+                .collect::<PyResult<Vec<f64>>>()
+        })?;
+        vars_from(&values)
     }
 
-    /// Calls `f(rgb, labels_buffer, labels)` on the current state, reading
-    /// ViZDoom's numpy buffers in place (no copy), or returns `None` between
-    /// episodes. `labels` are `(value, object_name)` in ViZDoom's order.
-    pub fn with_state<R>(&self, f: impl FnOnce(&[u8], &[u8], &[(u8, &str)]) -> R) -> Result<Option<R>> {
+    /// True while the agent is dead.
+    pub fn is_player_dead(&self) -> Result<bool> {
+        Ok(segdoom_pyhost::with_python(|py| self.game.bind(py).call_method0("is_player_dead")?.extract())?)
+    }
+
+    /// Calls `f` on the current state, reading ViZDoom's numpy buffers in
+    /// place (no copy), or returns `None` between episodes.
+    pub fn with_state<R>(&self, f: impl FnOnce(State<'_>) -> R) -> Result<Option<R>> {
         let (h, w) = (self.config.height as usize, self.config.width as usize);
-        Ok(segdoom_pyhost::with_python(|py| {
+        let out = segdoom_pyhost::with_python(|py| {
             let state = self.game.bind(py).call_method0("get_state")?;
             if state.is_none() {
                 return Ok(None);
@@ -274,19 +345,30 @@ impl DoomGame {
                 labels.push((l.getattr("value")?.extract()?, l.getattr("object_name")?.extract()?));
             }
             let labels: Vec<(u8, &str)> = labels.iter().map(|(v, n)| (*v, n.as_str())).collect();
+            let values = pyo3::buffer::PyBuffer::<f64>::get(&state.getattr("game_variables")?)?.to_vec(py)?;
+            let Ok(vars) = vars_from(&values) else {
+                return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                    "the state has {} game variables, segdoom asked for {}",
+                    values.len(),
+                    VARIABLES.len()
+                )));
+            };
             let rgb = pyo3::buffer::PyBuffer::<u8>::get(&screen)?;
             let lb = pyo3::buffer::PyBuffer::<u8>::get(&labels_buffer)?;
-            let out = with_bytes(&rgb, h * w * 3, |rgb| with_bytes(&lb, h * w, |lb| f(rgb, lb, &labels)))??;
+            let out = with_bytes(&rgb, h * w * 3, |rgb| {
+                with_bytes(&lb, h * w, |labels_buffer| f(State { rgb, labels_buffer, labels: &labels, vars }))
+            })??;
             Ok(Some(out))
-        })?)
+        })?;
+        Ok(out)
     }
 
     /// The current observation, copied out, or `None` between episodes.
     pub fn observe(&self) -> Result<Option<Observation>> {
-        self.with_state(|rgb, lb, labels| Observation {
-            rgb: rgb.to_vec(),
-            labels_buffer: lb.to_vec(),
-            labels: labels.iter().map(|(v, n)| (*v, n.to_string())).collect(),
+        self.with_state(|s| Observation {
+            rgb: s.rgb.to_vec(),
+            labels_buffer: s.labels_buffer.to_vec(),
+            labels: s.labels.iter().map(|(v, n)| (*v, n.to_string())).collect(),
         })
     }
 }

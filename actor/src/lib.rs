@@ -2,11 +2,15 @@
 //! `vizdoom` Python package embedded with pyo3, and ground-truth semantic
 //! segmentation masks built from the labels buffer in Rust.
 //!
-//! So far this crate records real frames for the codec benchmark
-//! (`segdoom codec record`); the actor process (policy inference, rollouts on
-//! zenoh) builds on it.
+//! [`service::run`] is the actor process (`segdoom actor`): `k`
+//! environments stepping in parallel, one batched policy, compressed
+//! rollouts and episode summaries out on zenoh, weights in.
 //!
 //! # Layout
+//! - [`service`]: [`service::ActorConfig`] and the actor loop.
+//! - [`vec_env`]: the environments, one thread each, restarted when they fail.
+//! - [`env`]: one environment (deathmatch or Gymnasium) behind one interface.
+//! - [`acting`]: the batched policy network or random actions; weight checks.
 //! - [`game`]: [`game::GameConfig`] (the thesis game, DESIGN.md section 5) and
 //!   [`game::DoomGame`], one engine instance.
 //! - [`gym`]: any Gymnasium environment with discrete actions and Box observations.
@@ -19,13 +23,17 @@
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod acting;
 pub mod actions;
+pub mod env;
 pub mod game;
 pub mod gym;
 pub mod mask;
 pub mod obs;
 pub mod record;
 pub mod reward;
+pub mod service;
+pub mod vec_env;
 
 /// Errors of the actor.
 #[derive(Debug, thiserror::Error)]
@@ -36,6 +44,9 @@ pub enum Error {
     /// A game setting is invalid.
     #[error("game config: {0}")]
     Config(String),
+    /// The bus failed (zenoh).
+    #[error("bus: {0}")]
+    Bus(String),
     /// A frame could not be encoded.
     #[error(transparent)]
     Codec(#[from] segdoom_codec::CodecError),

@@ -49,9 +49,9 @@ pub fn record_npz(
             continue;
         }
         let (ss_out, rgb_out) = (&mut ss[i * h * w..(i + 1) * h * w], &mut rgb[i * h * w * 3..(i + 1) * h * w * 3]);
-        let seen = game.with_state(|frame, labels_buffer, labels| {
-            mask::build_mask(labels_buffer, w, labels, ss_out);
-            rgb_out.copy_from_slice(frame);
+        let seen = game.with_state(|s| {
+            mask::build_mask(s.labels_buffer, w, s.labels, ss_out);
+            rgb_out.copy_from_slice(s.rgb);
         })?;
         if seen.is_none() {
             game.step(9)?;

@@ -36,7 +36,7 @@ pub const AMMO_TYPES: usize = 10;
 /// One slot per ammo type: bullets (pistol), shells, rockets, cells (plasma).
 const AMMO_TYPE_SLOTS: [usize; 4] = [2, 3, 5, 6];
 
-/// The game variables the reward reads, after a step.
+/// The game variables of a step (the reward's and the analyses').
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Vars {
     /// FRAGCOUNT.
@@ -45,8 +45,16 @@ pub struct Vars {
     pub deaths: f64,
     /// HEALTH.
     pub health: f64,
+    /// ARMOR.
+    pub armor: f64,
     /// DAMAGECOUNT (damage dealt to others).
     pub damage_count: f64,
+    /// SELECTED_WEAPON (thesis: 2 pistol, 3 shotgun).
+    pub selected_weapon: f64,
+    /// SELECTED_WEAPON_AMMO.
+    pub selected_weapon_ammo: f64,
+    /// ANGLE, degrees.
+    pub angle: f64,
     /// AMMO0..AMMO9 (per weapon slot).
     pub ammo: [f64; AMMO_TYPES],
     /// WEAPON0..WEAPON9: 1 when the weapon of that slot is owned.

@@ -131,6 +131,11 @@ pub fn episode(run: &RunId, component: &ComponentId) -> Result<KeyExpr<'static>>
     key(format!("{ROOT}/{run}/episode/{component}"))
 }
 
+/// `segdoom/<run>/episode/*`: every component's episode summaries.
+pub fn episode_all(run: &RunId) -> Result<KeyExpr<'static>> {
+    key(format!("{ROOT}/{run}/episode/*"))
+}
+
 /// `segdoom/<run>/capture/<id>`.
 pub fn capture(run: &RunId, component: &ComponentId) -> Result<KeyExpr<'static>> {
     key(format!("{ROOT}/{run}/capture/{component}"))

@@ -6,6 +6,8 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+mod actor_cmd;
+mod bench_cmd;
 mod codec_cmd;
 
 /// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
@@ -31,6 +33,21 @@ enum Command {
     /// Observation codecs: record real frames and benchmark the codecs on them.
     #[command(subcommand)]
     Codec(CodecCommand),
+    /// Run an actor: k games in parallel threads, one batched policy, rollouts
+    /// and episode summaries published on segdoom/<run>/..., weights read from
+    /// the bus. Stops at --steps or on Ctrl-C/SIGTERM, closing every engine.
+    Actor(actor_cmd::ActorArgs),
+    /// Benchmarks with their baselines measured in the same run.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Agent steps/s of the actor (random policy, and the thesis network on each
+    /// representation) beside the raw vizdoom Python loop, and bytes on the
+    /// wire per agent step.
+    Actor(bench_cmd::ActorBenchArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -52,6 +69,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Codec(CodecCommand::Record(args)) => codec_cmd::record(args),
         Command::Codec(CodecCommand::Bench(args)) => codec_cmd::bench(args),
+        Command::Actor(args) => actor_cmd::actor(args),
+        Command::Bench(BenchCommand::Actor(args)) => bench_cmd::actor(args),
     }
 }
 

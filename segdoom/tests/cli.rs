@@ -21,7 +21,7 @@ fn help_runs_with_an_empty_environment() {
     let dir = tempfile::tempdir().expect("tempdir");
     let out = segdoom(&["--help"], dir.path());
     assert!(out.status.success(), "{}", text(&out));
-    for sub in ["schema", "codec"] {
+    for sub in ["schema", "codec", "actor", "bench"] {
         assert!(text(&out).contains(sub), "{sub} missing from --help");
     }
     let out = segdoom(&["codec", "bench", "--help"], dir.path());
@@ -96,4 +96,115 @@ fn bad_frame_files_get_clear_errors() {
     assert_eq!(out.status.code(), Some(1), "{}", text(&out));
     assert!(text(&out).contains("junk.npz"), "{}", text(&out));
     assert!(!text(&out).contains("panicked"), "{}", text(&out));
+}
+
+/// Pids of live (not zombie) `vizdoom` processes whose parent is `parent`.
+fn engines_of(parent: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir("/proc").expect("/proc").flatten() {
+        let Ok(stat) = std::fs::read_to_string(entry.path().join("stat")) else { continue };
+        let Some((head, rest)) = stat.rsplit_once(") ") else { continue };
+        let fields: Vec<&str> = rest.split_whitespace().collect();
+        let Some((pid, comm)) = head.split_once(" (") else { continue };
+        if comm == "vizdoom" && fields.get(1) == Some(&parent.to_string().as_str()) && fields[0] != "Z" {
+            out.push(pid.parse().expect("pid"));
+        }
+    }
+    out
+}
+
+fn alive(pid: u32) -> bool {
+    std::fs::read_to_string(format!("/proc/{pid}/stat"))
+        .is_ok_and(|s| s.rsplit_once(") ").is_some_and(|(_, rest)| !rest.starts_with('Z')))
+}
+
+#[test]
+fn actor_stops_cleanly_on_sigterm() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_segdoom"))
+        .args(["actor", "--envs", "2", "--run", "sigterm", "--no-multicast-scouting"])
+        .env_clear()
+        .env("SEGDOOM_LOG", "info")
+        .current_dir(dir.path())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn the actor");
+    let stderr = child.stderr.take().expect("stderr");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let mut log = Vec::new();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while !log.iter().any(|l: &String| l.contains("until weights arrive")) {
+        assert!(std::time::Instant::now() < deadline, "the actor did not start: {log:#?}");
+        if let Ok(line) = rx.recv_timeout(std::time::Duration::from_millis(100)) {
+            log.push(line);
+        }
+    }
+    // Let it play a moment, then stop it as a user or an orchestrator would.
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let engines = engines_of(child.id());
+    assert_eq!(engines.len(), 2, "one engine per env: {engines:?}");
+    Command::new("kill").args(["-TERM", &child.id().to_string()]).status().expect("kill");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            break status;
+        }
+        assert!(std::time::Instant::now() < deadline, "the actor did not stop within 30 s of SIGTERM");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    log.extend(rx.try_iter());
+    assert!(status.success(), "exit {status}: {log:#?}");
+    assert!(log.iter().any(|l| l.contains("actor stopped")), "{log:#?}");
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let left: Vec<u32> = engines.into_iter().filter(|&p| alive(p)).collect();
+    assert!(left.is_empty(), "engine processes left behind: {left:?}");
+}
+
+#[test]
+fn actor_config_errors_name_the_file_and_field() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let cfg = dir.path().join("actor.toml");
+    std::fs::write(&cfg, "envs = 2\nchunk_step = 64\n").expect("write");
+    let out = segdoom(&["actor", "--config", cfg.to_str().expect("utf8")], dir.path());
+    assert!(!out.status.success());
+    let t = text(&out);
+    assert!(t.contains("actor.toml") && t.contains("chunk_step"), "{t}");
+    let out = segdoom(&["actor", "--run", "no/slashes"], dir.path());
+    assert!(!out.status.success() && text(&out).contains("no/slashes"), "{}", text(&out));
+    let out = segdoom(&["bench", "actor", "--rows", "quake"], dir.path());
+    assert!(!out.status.success() && text(&out).contains("quake"), "{}", text(&out));
+}
+
+#[test]
+fn bench_actor_reports_rates_and_wire_bytes() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = segdoom(&["bench", "actor", "--steps", "150", "--repeat", "1", "--rows", "random,ss", "--json"], &root);
+    assert!(out.status.success(), "{}", text(&out));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert!(doc["wad"].as_str().expect("wad").ends_with("bots_deathmatch_map1.wad"), "the thesis Map 1 by default");
+    let rows = doc["rows"].as_array().expect("rows");
+    assert_eq!(rows.len(), 3);
+    for r in rows {
+        assert!(r["steps_per_second"].as_f64().expect("rate") > 10.0, "{r}");
+    }
+    assert!(rows[0]["wire_bytes_per_step"].is_null(), "the raw loop publishes nothing");
+    let ss = rows[2]["wire_bytes_per_step"].as_f64().expect("bytes");
+    assert!(ss > 50.0 && ss < 1024.0, "SS costs {ss} B per agent step on the wire");
+}
+
+#[test]
+fn the_example_actor_config_runs() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = segdoom(
+        &["actor", "--config", "deploy/actor-map1.toml", "--envs", "1", "--steps", "30", "--no-multicast-scouting"],
+        &root,
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(text(&out).contains("actor stopped"), "{}", text(&out));
 }

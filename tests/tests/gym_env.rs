@@ -9,7 +9,7 @@ fn cartpole_episodes_run_and_end() {
     let mut env = GymEnv::make("CartPole-v1").expect("CartPole-v1");
     assert_eq!((env.obs_dim(), env.num_actions()), (4, 2));
     let first = env.reset(Some(7)).expect("reset");
-    assert_eq!(first.len(), 4);
+    assert_eq!(first.vector().len(), 4);
     assert_eq!(env.reset(Some(7)).expect("reset"), first, "seeded resets repeat");
     // Always pushing left ends an episode within a few dozen steps.
     let mut steps = 0;
@@ -34,4 +34,23 @@ fn unsupported_spaces_and_ids_are_errors() {
     assert!(err.to_string().contains("not Discrete"), "{err}");
     let err = GymEnv::make("NoSuchEnv-v0").err().expect("unknown id");
     assert!(err.to_string().contains("NoSuchEnv"), "{err}");
+}
+
+#[test]
+fn vizdoom_gymnasium_envs_give_rgb_screens() {
+    use segdoom_actor::gym::{GymObs, ObsKind};
+    let mut env = GymEnv::make("VizdoomBasic-v1").expect("VizdoomBasic-v1");
+    assert_eq!(env.obs_kind(), ObsKind::Image { height: 240, width: 320 }, "the Dict's screen");
+    assert_eq!(env.num_actions(), 4);
+    let GymObs::Image(first) = env.reset(Some(1)).expect("reset") else { panic!("an image") };
+    assert_eq!(first.len(), 240 * 320 * 3);
+    assert!(first.iter().any(|&b| b != first[0]), "a rendered frame, not a blank one");
+    let s = env.step(1).expect("step");
+    assert!(matches!(s.obs, GymObs::Image(ref b) if b.len() == first.len()));
+    let bad = segdoom_actor::gym::GymConfig {
+        obs_key: Some("depth".into()),
+        ..segdoom_actor::gym::GymConfig::new("VizdoomBasic-v1")
+    };
+    let err = GymEnv::from_config(&bad).err().expect("no such key");
+    assert!(err.to_string().contains("obs_key"), "{err}");
 }

@@ -29,6 +29,10 @@ fn live_rewards_follow_the_game_variables() {
         // not stop us for long.
         game.step(if step % 5 == 0 { 0 } else { 10 + (step / 20) % 2 }).expect("step");
         let after = game.vars().expect("vars");
+        // The fast path (the state's own variable array) reads the same values.
+        if let Some(from_state) = game.with_state(|s| s.vars).expect("state") {
+            assert_eq!(from_state, after, "step {step}");
+        }
         let b = shaper.step(&after);
         // Recompute by hand from what ViZDoom reported.
         let dh = after.health.max(0.0) - before.health.max(0.0);

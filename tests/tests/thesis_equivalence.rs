@@ -65,9 +65,9 @@ fn rust_matches_thesis_python_on_real_frames() {
         let Some(obs) = game.observe().expect("observe") else { break };
         // The production path: the mask built from ViZDoom's buffer in place.
         let ours = game
-            .with_state(|_, labels_buffer, labels| {
+            .with_state(|s| {
                 let mut m = vec![0u8; h * w];
-                build_mask(labels_buffer, w, labels, &mut m);
+                build_mask(s.labels_buffer, w, s.labels, &mut m);
                 m
             })
             .expect("state")

@@ -1,0 +1,281 @@
+//! How an actor picks actions: the policy network batched over its
+//! environments (no-grad, eval-mode batch norm), or uniformly at random.
+//! Weights from the bus replace the network only after every check passes.
+
+use segdoom_policy::obs::preprocess;
+use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
+use segdoom_proto::v1::PolicyWeights;
+use serde::Deserialize;
+use tch::{Device, Kind, Tensor};
+
+use crate::env::EnvObs;
+use crate::{Error, Result};
+
+/// Which policy acts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyKind {
+    /// The thesis network (or SB3's MLP for vectors), weights from the learner.
+    #[default]
+    Network,
+    /// Uniformly random actions (benchmarks, exploration baselines).
+    Random,
+}
+
+/// One action choice.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Choice {
+    /// The action index.
+    pub action: usize,
+    /// Its log-probability under the acting policy.
+    pub log_prob: f32,
+    /// The policy's value estimate of the observation.
+    pub value: f32,
+}
+
+/// Why a `PolicyWeights` was not applied.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Rejected {
+    /// Not a `PolicyWeights` message.
+    #[error("not a PolicyWeights message: {0}")]
+    Decode(String),
+    /// Weights of another run.
+    #[error("weights of run {0:?}")]
+    OtherRun(String),
+    /// Not newer than what acts now.
+    #[error("version {got} is not newer than {current}")]
+    Old {
+        /// The offered version.
+        got: u64,
+        /// The version acting now.
+        current: u64,
+    },
+    /// A network of another shape.
+    #[error("network spec {0}")]
+    Spec(String),
+    /// The tensors do not load.
+    #[error("weights do not load: {0}")]
+    Weights(String),
+}
+
+/// The acting policy and its version.
+pub enum Acting {
+    /// The network.
+    Network {
+        /// The network, on its device.
+        policy: Box<Policy>,
+        /// Its version (0 = the seeded initialisation).
+        version: u64,
+        /// Argmax instead of sampling.
+        deterministic: bool,
+    },
+    /// Random actions.
+    Random {
+        /// The generator.
+        rng: SplitMix64,
+        /// Number of actions.
+        num_actions: usize,
+    },
+}
+
+fn parse_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => Ok(Device::Cuda(0)),
+        "auto" => Ok(Device::cuda_if_available()),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(Device::Cuda)
+            .ok_or_else(|| Error::Config(format!("device {other:?}: use cpu, cuda, cuda:N or auto"))),
+    }
+}
+
+impl Acting {
+    /// The policy of `kind` for `spec`; the network starts from the seeded
+    /// initialisation, version 0.
+    pub fn new(kind: PolicyKind, spec: &NetworkSpec, device: &str, seed: u64, deterministic: bool) -> Result<Self> {
+        Ok(match kind {
+            PolicyKind::Random => Self::Random { rng: SplitMix64(seed), num_actions: spec.num_actions as usize },
+            PolicyKind::Network => {
+                let device = parse_device(device)?;
+                if device != Device::Cpu && !tch::Cuda::is_available() {
+                    return Err(Error::Config("device cuda: no CUDA device is available here; use cpu".into()));
+                }
+                let policy = Policy::new(spec.clone(), device, seed).map_err(policy_err)?;
+                Self::Network { policy: Box::new(policy), version: 0, deterministic }
+            }
+        })
+    }
+
+    /// The version acting now (0 until weights arrive; always 0 when random).
+    pub fn version(&self) -> u64 {
+        match self {
+            Self::Network { version, .. } => *version,
+            Self::Random { .. } => 0,
+        }
+    }
+
+    fn batch(policy: &Policy, obs: &[&EnvObs]) -> Result<Tensor> {
+        let spec = policy.spec();
+        let n = obs.len() as i64;
+        let t = if spec.representation == Representation::Vector {
+            let flat: Vec<f32> = obs.iter().flat_map(|o| o.vector.iter().copied()).collect();
+            if flat.len() != obs.len() * spec.obs_dim as usize {
+                return Err(Error::Config(format!("vector observations do not have {} values", spec.obs_dim)));
+            }
+            Tensor::from_slice(&flat).view([n, i64::from(spec.obs_dim)]).to_device(policy.device())
+        } else {
+            let flat: Vec<u8> = obs.iter().flat_map(|o| o.input.iter().copied()).collect();
+            let (c, h, w) = (i64::from(spec.channels()), i64::from(spec.height), i64::from(spec.width));
+            if flat.len() as i64 != n * c * h * w {
+                return Err(Error::Config(format!("observations are not {c}x{h}x{w}")));
+            }
+            preprocess(spec, &Tensor::from_slice(&flat).view([n, c, h, w]).to_device(policy.device()))
+        };
+        Ok(t)
+    }
+
+    /// Chooses one action per observation, in one batch.
+    pub fn act(&mut self, obs: &[&EnvObs]) -> Result<Vec<Choice>> {
+        match self {
+            Self::Random { rng, num_actions } => {
+                let log_prob = -(*num_actions as f32).ln();
+                Ok(obs
+                    .iter()
+                    .map(|_| Choice { action: (rng.next_u64() % *num_actions as u64) as usize, log_prob, value: 0.0 })
+                    .collect())
+            }
+            Self::Network { policy, deterministic, .. } => {
+                let x = Self::batch(policy, obs)?;
+                let (actions, log_probs, values) = policy.act(&x, *deterministic);
+                let to_vec = |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu));
+                let actions = Vec::<i64>::try_from(actions.to_device(Device::Cpu)).map_err(tch_err)?;
+                let log_probs = to_vec(log_probs).map_err(tch_err)?;
+                let values = to_vec(values).map_err(tch_err)?;
+                Ok(actions
+                    .iter()
+                    .zip(log_probs)
+                    .zip(values)
+                    .map(|((&a, log_prob), value)| Choice { action: a as usize, log_prob, value })
+                    .collect())
+            }
+        }
+    }
+
+    /// The value estimates of observations (0 for the random policy).
+    pub fn values(&self, obs: &[&EnvObs]) -> Result<Vec<f32>> {
+        match self {
+            Self::Random { .. } => Ok(vec![0.0; obs.len()]),
+            Self::Network { policy, .. } => {
+                if obs.is_empty() {
+                    return Ok(Vec::new());
+                }
+                let x = Self::batch(policy, obs)?;
+                let v = tch::no_grad(|| policy.forward_t(&x, false).values);
+                Vec::<f32>::try_from(v.to_device(Device::Cpu)).map_err(tch_err)
+            }
+        }
+    }
+
+    /// Applies weights from the bus if they are for `run`, newer, and for this
+    /// network; on any failure the acting network is left untouched.
+    /// Returns the new version.
+    pub fn apply(&mut self, run: &str, message: &[u8]) -> Result<u64, Rejected> {
+        let Self::Network { policy, version, .. } = self else {
+            return Ok(0);
+        };
+        let w: PolicyWeights = segdoom_proto::decode(message).map_err(|e| Rejected::Decode(e.to_string()))?;
+        if !w.run_id.is_empty() && w.run_id != run {
+            return Err(Rejected::OtherRun(w.run_id));
+        }
+        if w.version <= *version {
+            return Err(Rejected::Old { got: w.version, current: *version });
+        }
+        let wire = w.spec.ok_or_else(|| Rejected::Spec("missing".into()))?;
+        let spec = NetworkSpec::from_wire(&wire).map_err(|e| Rejected::Spec(e.to_string()))?;
+        if spec != *policy.spec() {
+            return Err(Rejected::Spec(format!("{spec:?}, this actor runs {:?}", policy.spec())));
+        }
+        // Load into a new network, so a bad file cannot leave a half-loaded one.
+        let mut fresh = Policy::new(spec, policy.device(), 0).map_err(|e| Rejected::Weights(e.to_string()))?;
+        fresh.load_safetensors(&w.safetensors).map_err(|e| Rejected::Weights(e.to_string()))?;
+        **policy = fresh;
+        *version = w.version;
+        Ok(w.version)
+    }
+}
+
+fn policy_err(e: segdoom_policy::Error) -> Error {
+    Error::Config(format!("policy: {e}"))
+}
+
+fn tch_err(e: tch::TchError) -> Error {
+    Error::Config(format!("inference: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    fn weights(run: &str, version: u64, policy: &Policy) -> Vec<u8> {
+        PolicyWeights {
+            run_id: run.into(),
+            version,
+            safetensors: policy.to_safetensors().unwrap().into(),
+            spec: Some(policy.spec().to_wire()),
+        }
+        .encode_to_vec()
+    }
+
+    #[test]
+    fn only_good_newer_weights_for_this_network_apply() {
+        let spec = NetworkSpec::mlp(4, 2);
+        let mut acting = Acting::new(PolicyKind::Network, &spec, "cpu", 1, true).unwrap();
+        let obs = EnvObs { vector: vec![0.1, -0.2, 0.3, 0.0], ..EnvObs::default() };
+        let before = acting.values(&[&obs]).unwrap();
+        let trained = Policy::new(spec.clone(), Device::Cpu, 99).unwrap();
+        let other = Policy::new(NetworkSpec::mlp(4, 3), Device::Cpu, 5).unwrap();
+
+        assert!(matches!(acting.apply("r", b"\xff\xff garbage"), Err(Rejected::Decode(_))));
+        assert!(matches!(acting.apply("r", &weights("other", 3, &trained)), Err(Rejected::OtherRun(_))));
+        assert!(matches!(acting.apply("r", &weights("r", 0, &trained)), Err(Rejected::Old { .. })));
+        assert!(matches!(acting.apply("r", &weights("r", 3, &other)), Err(Rejected::Spec(_))));
+        let mut corrupt = PolicyWeights::decode(weights("r", 3, &trained).as_slice()).unwrap();
+        corrupt.safetensors = corrupt.safetensors.slice(..100);
+        assert!(matches!(acting.apply("r", &corrupt.encode_to_vec()), Err(Rejected::Weights(_))));
+        assert_eq!(acting.version(), 0);
+        assert_eq!(acting.values(&[&obs]).unwrap(), before, "rejected weights never touch the network");
+
+        assert_eq!(acting.apply("r", &weights("r", 3, &trained)), Ok(3));
+        assert_eq!(acting.version(), 3);
+        let want = tch::no_grad(|| trained.forward_t(&Tensor::from_slice(&obs.vector).view([1, 4]), false).values);
+        assert_eq!(acting.values(&[&obs]).unwrap(), Vec::<f32>::try_from(want).unwrap());
+        assert!(matches!(acting.apply("r", &weights("r", 3, &trained)), Err(Rejected::Old { .. })), "replays");
+    }
+
+    #[test]
+    fn batched_choices_and_the_random_policy() {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 40);
+        let mut acting = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
+        let obs: Vec<EnvObs> = (0..3).map(|i| EnvObs { input: vec![i as u8; 36 * 40], ..EnvObs::default() }).collect();
+        let refs: Vec<&EnvObs> = obs.iter().collect();
+        let choices = acting.act(&refs).unwrap();
+        assert_eq!(choices.len(), 3);
+        assert!(choices.iter().all(|c| c.action < 18 && c.log_prob < 0.0 && c.log_prob > -10.0));
+        let bad = EnvObs { input: vec![0; 10], ..EnvObs::default() };
+        assert!(acting.act(&[&bad]).is_err(), "a wrong-sized observation is an error");
+        let mut random = Acting::new(PolicyKind::Random, &spec, "cpu", 3, false).unwrap();
+        let mut seen = [false; 18];
+        for _ in 0..200 {
+            let c = random.act(&refs).unwrap();
+            for c in c {
+                seen[c.action] = true;
+                assert!((c.log_prob - (1.0f32 / 18.0).ln()).abs() < 1e-6);
+            }
+        }
+        assert!(seen.iter().all(|&s| s), "every action comes up");
+        assert!(Acting::new(PolicyKind::Network, &spec, "tpu", 0, false).is_err());
+    }
+}

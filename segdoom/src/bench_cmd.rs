@@ -1,0 +1,298 @@
+//! `segdoom bench actor`: agent steps/s of the actor beside the raw `vizdoom`
+//! Python loop with the same game settings, measured in the same run, and
+//! the bytes each agent step costs on the bus per representation.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use anyhow::{Context, bail};
+use pyo3::prelude::*;
+use segdoom_actor::acting::PolicyKind;
+use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
+use segdoom_actor::game::GameConfig;
+use segdoom_actor::service::{ActorConfig, ActorReport};
+use segdoom_common::bus::BusArgs;
+use segdoom_common::keys::{self, RunId};
+use segdoom_common::shutdown::Shutdown;
+use segdoom_policy::Representation;
+use serde::Serialize;
+use zenoh::Wait;
+
+/// The baseline loop, run by the venv's interpreter.
+const RAW_LOOP: &str = include_str!("../../python/bench/raw_loop.py");
+
+/// Where the thesis maps live beside a checkout.
+const THESIS_MAP1: &str = "../shared/maps/segdoom/bots_deathmatch_map1.wad";
+
+/// `segdoom bench actor` arguments.
+#[derive(Debug, clap::Args)]
+pub struct ActorBenchArgs {
+    /// WAD to play [default: the thesis Map 1 at ../shared/maps/segdoom if it is
+    /// there, else vizdoom's bundled multi_deathmatch.wad].
+    #[arg(long)]
+    wad: Option<PathBuf>,
+    /// Map inside the WAD.
+    #[arg(long, default_value = "MAP01")]
+    map: String,
+    /// ZCajun bots file [default: bots.cfg beside the WAD, if there is one].
+    #[arg(long)]
+    bots_cfg: Option<PathBuf>,
+    /// Bots in the deathmatch.
+    #[arg(long, default_value_t = 8)]
+    bots: u32,
+    /// Agent steps per environment in each measurement.
+    #[arg(long, default_value_t = 1000)]
+    steps: u64,
+    /// Environments in the actor; the baseline runs as many raw loops side by side.
+    #[arg(long, default_value_t = 1)]
+    envs: u32,
+    /// Measurements per row, interleaved; the median is reported.
+    #[arg(long, default_value_t = 3)]
+    repeat: u32,
+    /// Rows to measure (raw is always measured).
+    #[arg(long, value_delimiter = ',', default_value = "random,rgb,ss,rgb_ss,ss_stack")]
+    rows: Vec<String>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct Row {
+    name: String,
+    steps_per_second: f64,
+    runs: Vec<f64>,
+    /// Mean bytes on the wire per agent step (received by a subscriber).
+    wire_bytes_per_step: Option<f64>,
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    if s.is_empty() { 0.0 } else { s[s.len() / 2] }
+}
+
+fn game(args: &ActorBenchArgs) -> anyhow::Result<GameConfig> {
+    let wad = match &args.wad {
+        Some(w) => Some(w.clone()),
+        None => {
+            let thesis = PathBuf::from(THESIS_MAP1);
+            if thesis.is_file() {
+                Some(thesis)
+            } else {
+                tracing::warn!("{THESIS_MAP1} not found: benchmarking vizdoom's bundled map (pass --wad)");
+                None
+            }
+        }
+    };
+    let bots_cfg = args.bots_cfg.clone().or_else(|| {
+        let beside = wad.as_ref()?.parent()?.join("bots.cfg");
+        beside.is_file().then_some(beside)
+    });
+    let config = GameConfig { wad, map: args.map.clone(), bots_cfg, bots: args.bots, ..GameConfig::default() };
+    config.validate()?;
+    Ok(config)
+}
+
+/// `envs` raw loops side by side; their summed steps/s.
+fn raw_loops(game: &GameConfig, args: &ActorBenchArgs, round: u32) -> anyhow::Result<f64> {
+    let wad = match &game.wad {
+        Some(w) => w.to_string_lossy().into_owned(),
+        None => segdoom_pyhost::with_python(|py| {
+            let dir: String = py.import("vizdoom")?.getattr("scenarios_path")?.extract()?;
+            Ok(format!("{dir}/multi_deathmatch.wad"))
+        })?,
+    };
+    let mut children = Vec::new();
+    for i in 0..args.envs {
+        let mut cmd = Command::new(env!("SEGDOOM_PYTHON_EXE"));
+        cmd.arg("-")
+            .args(["--wad", &wad, "--map", &game.map])
+            .args(["--bots", &game.bots.to_string(), "--timeout", &game.episode_timeout.to_string()])
+            .args(["--steps", &args.steps.to_string(), "--warmup", "0"])
+            .args(["--seed", &(round * 100 + i).to_string()]);
+        if let Some(b) = &game.bots_cfg {
+            cmd.arg("--bots-cfg").arg(b);
+        }
+        let mut child = cmd
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .context("cannot start the venv's python for the raw loop")?;
+        child.stdin.take().context("stdin")?.write_all(RAW_LOOP.as_bytes())?;
+        children.push(child);
+    }
+    let mut total = 0.0;
+    for child in children {
+        let out = child.wait_with_output()?;
+        if !out.status.success() {
+            bail!("the raw vizdoom loop failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+        }
+        let line = String::from_utf8_lossy(&out.stdout);
+        let v: serde_json::Value = serde_json::from_str(line.trim()).context("raw loop output")?;
+        total += v["steps_per_second"].as_f64().context("steps_per_second")?;
+    }
+    Ok(total)
+}
+
+struct Bus {
+    actor: zenoh::Session,
+    received: Arc<AtomicU64>,
+    _counter: zenoh::Session,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+fn bus(run: &RunId) -> anyhow::Result<Bus> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let open = |a: BusArgs| zenoh::open(a.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"));
+    let counter = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
+    let actor = open(BusArgs::loopback(vec![], vec![ep]))?;
+    let received = Arc::new(AtomicU64::new(0));
+    let r = received.clone();
+    let subscriber = counter
+        .declare_subscriber(keys::rollout_all(run)?)
+        .callback(move |s| {
+            r.fetch_add(s.payload().len() as u64, Ordering::Relaxed);
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    // Let the two peers meet, so the first chunk has a subscriber.
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    Ok(Bus { actor, received, _counter: counter, _subscriber: subscriber })
+}
+
+fn actor_run(
+    bus: &Bus,
+    game: &GameConfig,
+    args: &ActorBenchArgs,
+    policy: PolicyKind,
+    representation: Representation,
+    round: u32,
+) -> anyhow::Result<(ActorReport, u64)> {
+    let config = ActorConfig {
+        run: "bench".into(),
+        id: Some("bench-actor".into()),
+        envs: args.envs,
+        seed: u64::from(round) * 100,
+        policy,
+        weights_query_ms: 50,
+        stats_interval_s: 3600.0,
+        env: EnvConfig::Doom(DoomEnvConfig { representation, stack: 4, game: game.clone(), ..Default::default() }),
+        ..ActorConfig::default()
+    };
+    let before = bus.received.load(Ordering::Relaxed);
+    let (_trigger, shutdown) = Shutdown::new();
+    let report = segdoom_actor::service::run(&config, &bus.actor, Some(args.steps), &shutdown)?;
+    // Wait for the last chunk to arrive.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while bus.received.load(Ordering::Relaxed) - before < report.rollout_bytes && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    Ok((report, bus.received.load(Ordering::Relaxed) - before))
+}
+
+fn parse_row(name: &str) -> anyhow::Result<(PolicyKind, Representation, &'static str)> {
+    Ok(match name {
+        "random" => (PolicyKind::Random, Representation::Ss, "actor, random policy (SS on the wire)"),
+        "rgb" => (PolicyKind::Network, Representation::Rgb, "actor, thesis network, RGB"),
+        "ss" => (PolicyKind::Network, Representation::Ss, "actor, thesis network, SS"),
+        "rgb_ss" => (PolicyKind::Network, Representation::RgbSs, "actor, thesis network, RGB+SS"),
+        "ss_stack" => (PolicyKind::Network, Representation::SsStack, "actor, thesis network, SS(4)"),
+        other => bail!("unknown row {other:?}: use random, rgb, ss, rgb_ss, ss_stack"),
+    })
+}
+
+/// Runs the benchmark and prints the table.
+pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
+    let game = game(&args)?;
+    let rows: Vec<_> = args.rows.iter().map(|r| parse_row(r)).collect::<anyhow::Result<_>>()?;
+    let run = RunId::new("bench")?;
+    let bus = bus(&run)?;
+    let mut raw = Vec::new();
+    let mut measured: Vec<(Vec<f64>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); rows.len()];
+    for round in 0..args.repeat.max(1) {
+        tracing::info!(round = round + 1, of = args.repeat, "raw vizdoom loop");
+        raw.push(raw_loops(&game, &args, round)?);
+        for ((policy, repr, name), (rates, bytes)) in rows.iter().zip(measured.iter_mut()) {
+            tracing::info!(round = round + 1, of = args.repeat, "{name}");
+            let (report, received) = actor_run(&bus, &game, &args, *policy, *repr, round)?;
+            if received != report.rollout_bytes {
+                bail!("{name}: published {} rollout bytes, the subscriber got {received}", report.rollout_bytes);
+            }
+            rates.push(report.steps_per_second());
+            bytes.push(received as f64 / report.steps.max(1) as f64);
+        }
+    }
+    let mut table = vec![Row {
+        name: "raw vizdoom Python loop (baseline)".into(),
+        steps_per_second: median(&raw),
+        runs: raw,
+        wire_bytes_per_step: None,
+    }];
+    for ((_, _, name), (rates, bytes)) in rows.iter().zip(measured) {
+        table.push(Row {
+            name: (*name).into(),
+            steps_per_second: median(&rates),
+            runs: rates,
+            wire_bytes_per_step: Some(median(&bytes)),
+        });
+    }
+    let wad = game.wad.as_ref().map_or("vizdoom multi_deathmatch.wad".into(), |w| w.display().to_string());
+    if args.json {
+        let doc = serde_json::json!({
+            "wad": wad, "map": game.map, "bots": game.bots, "envs": args.envs,
+            "steps_per_env": args.steps, "repeat": args.repeat, "rows": table,
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+        return Ok(());
+    }
+    println!(
+        "agent steps/s, {wad} {}, {} bots, {} env(s), {} steps per env, median of {}",
+        game.map, game.bots, args.envs, args.steps, args.repeat
+    );
+    println!();
+    println!("{:<40} {:>9} {:>8} {:>13}   runs", "", "steps/s", "vs raw", "wire B/step");
+    let base = table[0].steps_per_second;
+    for r in &table {
+        let bytes = r.wire_bytes_per_step.map_or("-".into(), |b| format!("{b:.0}"));
+        let runs: Vec<String> = r.runs.iter().map(|v| format!("{v:.0}")).collect();
+        println!(
+            "{:<40} {:>9.0} {:>7.1}% {:>13}   {}",
+            r.name,
+            r.steps_per_second,
+            100.0 * r.steps_per_second / base,
+            bytes,
+            runs.join(" ")
+        );
+    }
+    println!();
+    println!("targets: random policy >= 95% of the raw loop; SS <= 1024 B on the wire per agent step");
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The baseline presses the same buttons as the actor for every action.
+    #[test]
+    fn raw_loop_plays_the_thesis_actions() {
+        let (buttons, actions): (Vec<String>, Vec<Vec<f64>>) = segdoom_pyhost::with_python(|py| {
+            let code =
+                std::ffi::CString::new(RAW_LOOP).map_err(|e| pyo3::exceptions::PyValueError::new_err(e.to_string()))?;
+            let m = pyo3::types::PyModule::from_code(py, &code, c"raw_loop.py", c"raw_loop")?;
+            Ok((m.getattr("BUTTONS")?.extract()?, m.getattr("ACTIONS")?.extract()?))
+        })
+        .unwrap();
+        assert_eq!(buttons, segdoom_actor::actions::BUTTONS);
+        assert_eq!(actions.len(), 18);
+        for (i, a) in actions.iter().enumerate() {
+            assert_eq!(a.as_slice(), segdoom_actor::actions::buttons(i).unwrap().as_slice(), "action {i}");
+        }
+    }
+}
