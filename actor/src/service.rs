@@ -22,7 +22,7 @@ use serde::Deserialize;
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
-use crate::acting::{Acting, PolicyKind};
+use crate::acting::{Acting, Choice, PolicyKind};
 use crate::env::{EnvConfig, EnvObs, EpisodeStats};
 use crate::vec_env::{Outcome, VecEnv};
 use crate::{Error, Result};
@@ -37,8 +37,12 @@ pub struct ActorConfig {
     pub id: Option<String>,
     /// Environments stepped by this process (thesis: 4 per PPO rollout).
     pub envs: u32,
-    /// Steps per environment in each published `RolloutChunk`.
+    /// Steps per environment in each published `RolloutChunk` (on average:
+    /// a chunk goes out when `chunk_steps * envs` steps are waiting).
     pub chunk_steps: u32,
+    /// How long the network waits for more environments to batch, in
+    /// milliseconds, once one is ready (random actions never wait).
+    pub batch_wait_ms: f64,
     /// Seeds the environments (env i gets seed + i), the random policy and
     /// the initial network.
     pub seed: u64,
@@ -65,6 +69,7 @@ impl Default for ActorConfig {
             id: None,
             envs: 4,
             chunk_steps: 128,
+            batch_wait_ms: 2.0,
             seed: 0,
             policy: PolicyKind::Network,
             deterministic: false,
@@ -108,7 +113,7 @@ impl ActorConfig {
 /// What an actor did, returned when it stops.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ActorReport {
-    /// Agent steps per environment.
+    /// Agent steps of the environment that played fewest.
     pub steps_per_env: u64,
     /// Agent steps over all environments.
     pub steps: u64,
@@ -155,12 +160,41 @@ impl WeightsSlot {
     }
 }
 
-/// Per-environment state of the chunk being filled.
-#[derive(Default)]
-struct Pending {
-    steps: Vec<Step>,
+/// One environment as the loop sees it.
+struct EnvState {
+    /// The observation to act on next (while not in flight).
+    obs: EnvObs,
+    /// In flight: the observation acted on, the choice and the acting version.
+    acted: Option<(EnvObs, Choice, u64)>,
+    /// Steps not yet published.
+    pending: Vec<Step>,
     /// The next step starts a trajectory.
     episode_start: bool,
+    /// Index of the running episode.
+    episode: u64,
+    /// Steps finished.
+    steps: u64,
+}
+
+/// The publishers of one actor.
+struct Outbox {
+    rollouts: zenoh::pubsub::Publisher<'static>,
+    episodes: zenoh::pubsub::Publisher<'static>,
+    stats: zenoh::pubsub::Publisher<'static>,
+}
+
+/// The actor loop's state.
+struct ActorLoop<'a> {
+    config: &'a ActorConfig,
+    run: RunId,
+    id: ComponentId,
+    out: Outbox,
+    envs: VecEnv,
+    acting: Acting,
+    states: Vec<EnvState>,
+    sequence: u64,
+    chunk_version: u64,
+    report: ActorReport,
 }
 
 /// Runs an actor until `--steps` (`max_steps` per environment) or shutdown.
@@ -180,14 +214,15 @@ pub fn run(
         .declare_token(keys::alive(&run, ComponentKind::Actor, &id).map_err(bus_err)?)
         .wait()
         .map_err(bus_err)?;
-    let rollouts = session
-        .declare_publisher(keys::rollout(&run, &id).map_err(bus_err)?)
-        .congestion_control(CongestionControl::Block)
-        .wait()
-        .map_err(bus_err)?;
-    let episodes = session.declare_publisher(keys::episode(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?;
-    let stats = session.declare_publisher(keys::stats(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?;
-
+    let out = Outbox {
+        rollouts: session
+            .declare_publisher(keys::rollout(&run, &id).map_err(bus_err)?)
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(bus_err)?,
+        episodes: session.declare_publisher(keys::episode(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?,
+        stats: session.declare_publisher(keys::stats(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?,
+    };
     let slot = WeightsSlot::default();
     let inbox = slot.clone();
     let _weights = session
@@ -197,10 +232,8 @@ pub fn run(
         .map_err(bus_err)?;
 
     tracing::info!(actor = %id, run = %run, envs = config.envs, "starting environments");
-    let (mut envs, mut obs) = VecEnv::start(&config.env, config.envs as usize, config.seed, config.max_restarts)?;
-    let spec = envs.spec().clone();
-    let mut acting = Acting::new(config.policy, &spec, &config.device, config.seed, config.deterministic)?;
-    let mut report = ActorReport::default();
+    let (envs, first) = VecEnv::start(&config.env, config.envs as usize, config.seed, config.max_restarts)?;
+    let acting = Acting::new(config.policy, envs.spec(), &config.device, config.seed, config.deterministic)?;
     if config.policy == PolicyKind::Network {
         tracing::info!(
             seed = config.seed,
@@ -212,174 +245,221 @@ pub fn run(
     } else {
         tracing::info!("acting with uniformly random actions");
     }
+    let states = first
+        .into_iter()
+        .map(|obs| EnvState { obs, acted: None, pending: Vec::new(), episode_start: true, episode: 0, steps: 0 })
+        .collect();
+    let mut actor = ActorLoop {
+        config,
+        run,
+        id,
+        out,
+        envs,
+        acting,
+        states,
+        sequence: 0,
+        chunk_version: 0,
+        report: ActorReport::default(),
+    };
+    actor.chunk_version = actor.acting.version();
+    actor.run(&slot, max_steps, shutdown)
+}
 
-    let mut pending: Vec<Pending> =
-        (0..envs.len()).map(|_| Pending { steps: Vec::new(), episode_start: true }).collect();
-    let mut sequence = 0u64;
-    let mut episode_index = vec![0u64; envs.len()];
-    let started = Instant::now();
-    let mut last_stats = Instant::now();
-    let mut chunk_version = acting.version();
+impl ActorLoop<'_> {
+    fn run(mut self, slot: &WeightsSlot, max_steps: Option<u64>, shutdown: &Shutdown) -> Result<ActorReport> {
+        // The network batches the environments that are ready within this
+        // wait; random actions need no batch.
+        let batch_wait = match self.config.policy {
+            PolicyKind::Network => Duration::from_secs_f64(self.config.batch_wait_ms.max(0.0) / 1000.0),
+            PolicyKind::Random => Duration::ZERO,
+        };
+        let started = Instant::now();
+        let mut last_stats = Instant::now();
+        let mut first_ready: Option<Instant> = Some(Instant::now());
+        loop {
+            if let Some(bytes) = slot.take() {
+                self.apply_weights(&bytes);
+            }
+            let stopping = shutdown.is_triggered();
+            let has_budget = |s: &EnvState| max_steps.is_none_or(|m| s.steps < m);
+            let ready: Vec<usize> = (0..self.states.len())
+                .filter(|&i| !stopping && self.states[i].acted.is_none() && has_budget(&self.states[i]))
+                .collect();
+            let in_flight = self.states.iter().filter(|s| s.acted.is_some()).count();
+            if ready.is_empty() && in_flight == 0 {
+                break;
+            }
+            let waited = first_ready.map_or(Duration::ZERO, |t| t.elapsed());
+            if !ready.is_empty() && (in_flight == 0 || waited >= batch_wait) {
+                self.act(&ready)?;
+                first_ready = None;
+                continue;
+            }
+            let timeout = if ready.is_empty() { Duration::from_millis(100) } else { batch_wait - waited };
+            if let Some((i, outcome)) = self.envs.next(timeout)? {
+                self.finish_step(i, outcome)?;
+                first_ready.get_or_insert_with(Instant::now);
+                self.report.steps += 1;
+                self.report.steps_per_env = self.states.iter().map(|s| s.steps).min().unwrap_or(0);
+            }
+            let pending: usize = self.states.iter().map(|s| s.pending.len()).sum();
+            if pending >= self.config.chunk_steps as usize * self.states.len() {
+                self.publish_chunk()?;
+            }
+            if last_stats.elapsed().as_secs_f64() >= self.config.stats_interval_s {
+                last_stats = Instant::now();
+                self.report.seconds = started.elapsed().as_secs_f64();
+                self.publish_stats(true)?;
+            }
+        }
+        self.report.seconds = started.elapsed().as_secs_f64();
+        if self.states.iter().any(|s| !s.pending.is_empty()) {
+            self.publish_chunk()?;
+        }
+        self.publish_stats(false)?;
+        let report = self.report.clone();
+        drop(self.envs);
+        tracing::info!(
+            steps = report.steps,
+            steps_per_second = format!("{:.0}", report.steps_per_second()),
+            episodes = report.episodes,
+            chunks = report.chunks,
+            "actor stopped"
+        );
+        Ok(report)
+    }
 
-    while !shutdown.is_triggered() && max_steps.is_none_or(|m| report.steps_per_env < m) {
-        if let Some(bytes) = slot.take() {
-            match acting.apply(run.as_str(), &bytes) {
-                Ok(v) if config.policy == PolicyKind::Network => tracing::info!(version = v, "new policy weights"),
-                Ok(_) => {}
-                Err(e) => {
-                    report.weights_rejected += 1;
-                    tracing::warn!(error = %e, "ignored a PolicyWeights message");
-                }
+    fn apply_weights(&mut self, bytes: &[u8]) {
+        match self.acting.apply(self.run.as_str(), bytes) {
+            Ok(v) if self.config.policy == PolicyKind::Network => tracing::info!(version = v, "new policy weights"),
+            Ok(_) => {}
+            Err(e) => {
+                self.report.weights_rejected += 1;
+                tracing::warn!(error = %e, "ignored a PolicyWeights message");
             }
         }
-        let version = acting.version();
-        let refs: Vec<&EnvObs> = obs.iter().collect();
-        let choices = acting.act(&refs)?;
-        let actions: Vec<usize> = choices.iter().map(|c| c.action).collect();
-        let outcomes = envs.step(&actions)?;
-        // Truncated episodes whose final observation exists: (env, obs).
-        let mut finals: Vec<(usize, EnvObs)> = Vec::new();
-        for (i, (outcome, choice)) in outcomes.into_iter().zip(&choices).enumerate() {
-            let p = &mut pending[i];
-            match outcome {
-                Outcome::Stepped(s) => {
-                    let acted_on = std::mem::replace(&mut obs[i], s.next);
-                    p.steps.push(Step {
-                        frames: acted_on.frames,
-                        vector_obs: acted_on.vector,
-                        action: choice.action as u32,
-                        reward: s.reward as f32,
-                        terminated: s.terminated,
-                        truncated: s.truncated,
-                        log_prob: choice.log_prob,
-                        value: choice.value,
-                        game_variables: s.vars,
-                        policy_version: version,
-                        episode_start: std::mem::take(&mut p.episode_start),
-                        // Without a final observation, the value of the last one.
-                        bootstrap_value: if s.truncated { choice.value } else { 0.0 },
-                    });
-                    if let Some(f) = s.final_obs.filter(|_| s.truncated) {
-                        finals.push((i, f));
-                    }
-                    if let Some(ended) = s.ended {
-                        p.episode_start = true;
-                        report.episodes += 1;
-                        let summary = summary(&run, &id, i, episode_index[i], &ended, version);
-                        episode_index[i] += 1;
-                        episodes.put(summary.encode_to_vec()).wait().map_err(bus_err)?;
-                    }
-                }
-                Outcome::Restarted { error, obs: first } => {
-                    tracing::warn!(env = i, %error, "environment failed and was restarted; its episode is dropped");
-                    report.restarts += 1;
-                    report.episodes_dropped += 1;
-                    episode_index[i] += 1;
-                    // Drop this chunk's steps of the broken episode; steps of
-                    // it already published end without a successor, which the
-                    // next step's episode_start tells the learner.
-                    let keep = p.steps.iter().rposition(|s| s.episode_start).unwrap_or(0);
-                    p.steps.truncate(keep);
-                    p.episode_start = true;
-                    obs[i] = first;
-                }
-            }
+    }
+
+    /// One batched choice for the ready environments, which then step.
+    fn act(&mut self, ready: &[usize]) -> Result<()> {
+        let version = self.acting.version();
+        let refs: Vec<&EnvObs> = ready.iter().map(|&i| &self.states[i].obs).collect();
+        let choices = self.acting.act(&refs)?;
+        for (&i, choice) in ready.iter().zip(choices) {
+            self.envs.dispatch(i, choice.action)?;
+            let obs = std::mem::take(&mut self.states[i].obs);
+            self.states[i].acted = Some((obs, choice, version));
         }
-        if !finals.is_empty() {
-            let refs: Vec<&EnvObs> = finals.iter().map(|(_, o)| o).collect();
-            for ((i, _), v) in finals.iter().zip(acting.values(&refs)?) {
-                if let Some(last) = pending[*i].steps.last_mut() {
-                    last.bootstrap_value = v;
+        Ok(())
+    }
+
+    fn finish_step(&mut self, i: usize, outcome: Outcome) -> Result<()> {
+        let state = &mut self.states[i];
+        let Some((acted_on, choice, version)) = state.acted.take() else {
+            return Err(Error::Config(format!("environment {i} answered without an action")));
+        };
+        state.steps += 1;
+        match outcome {
+            Outcome::Stepped(s) => {
+                let s = *s;
+                state.obs = s.next;
+                // Without a final observation, bootstrap from the last one's value.
+                let mut bootstrap_value = if s.truncated { choice.value } else { 0.0 };
+                if let Some(f) = s.final_obs.filter(|_| s.truncated) {
+                    bootstrap_value = self.acting.values(&[&f])?.first().copied().unwrap_or(choice.value);
+                }
+                let state = &mut self.states[i];
+                state.pending.push(Step {
+                    frames: acted_on.frames,
+                    vector_obs: acted_on.vector,
+                    action: choice.action as u32,
+                    reward: s.reward as f32,
+                    terminated: s.terminated,
+                    truncated: s.truncated,
+                    log_prob: choice.log_prob,
+                    value: choice.value,
+                    game_variables: s.vars,
+                    policy_version: version,
+                    episode_start: std::mem::take(&mut state.episode_start),
+                    bootstrap_value,
+                });
+                if let Some(ended) = s.ended {
+                    state.episode_start = true;
+                    let summary = summary(&self.run, &self.id, i, state.episode, &ended, version);
+                    state.episode += 1;
+                    self.report.episodes += 1;
+                    self.out.episodes.put(summary.encode_to_vec()).wait().map_err(bus_err)?;
                 }
             }
+            Outcome::Restarted { error, obs: first } => {
+                tracing::warn!(env = i, %error, "environment failed and was restarted; its episode is dropped");
+                self.report.restarts += 1;
+                self.report.episodes_dropped += 1;
+                state.episode += 1;
+                // Drop the unpublished steps of the broken episode; steps of
+                // it already published end without a successor, which the
+                // next step's episode_start tells the learner.
+                let keep = state.pending.iter().rposition(|s| s.episode_start).unwrap_or(0);
+                state.pending.truncate(keep);
+                state.episode_start = true;
+                state.obs = first;
+            }
         }
-        report.steps_per_env += 1;
-        report.steps += envs.len() as u64;
-        if report.steps_per_env.is_multiple_of(u64::from(config.chunk_steps)) {
-            publish_chunk(
-                &rollouts,
-                &run,
-                &id,
-                &acting,
-                &obs,
-                &mut pending,
-                &mut sequence,
-                chunk_version,
-                &mut report,
-            )?;
-            chunk_version = acting.version();
+        Ok(())
+    }
+
+    /// Publishes every environment's unpublished steps as one chunk.
+    fn publish_chunk(&mut self) -> Result<()> {
+        // The value after each env's last step: known for envs in flight (it
+        // was computed to act), computed now for the others.
+        let idle: Vec<usize> = (0..self.states.len()).filter(|&i| self.states[i].acted.is_none()).collect();
+        let refs: Vec<&EnvObs> = idle.iter().map(|&i| &self.states[i].obs).collect();
+        let idle_values = self.acting.values(&refs)?;
+        let mut envs = Vec::with_capacity(self.states.len());
+        for (i, state) in self.states.iter_mut().enumerate() {
+            let (last, last_value) = match &state.acted {
+                Some((obs, choice, _)) => (obs, choice.value),
+                None => (&state.obs, idle.iter().position(|&j| j == i).map_or(0.0, |k| idle_values[k])),
+            };
+            envs.push(EnvSteps {
+                env_index: i as u32,
+                steps: std::mem::take(&mut state.pending),
+                last_value,
+                last_frames: last.frames.clone(),
+                last_vector_obs: last.vector.clone(),
+            });
         }
-        if last_stats.elapsed().as_secs_f64() >= config.stats_interval_s {
-            last_stats = Instant::now();
-            report.seconds = started.elapsed().as_secs_f64();
-            report.policy_version = acting.version();
-            stats.put(component_stats(&id, &report).encode_to_vec()).wait().map_err(bus_err)?;
+        let chunk = RolloutChunk {
+            actor_id: self.id.to_string(),
+            run_id: self.run.to_string(),
+            sequence: self.sequence,
+            policy_version: self.chunk_version,
+            envs,
+        };
+        let bytes = chunk.encode_to_vec();
+        self.report.rollout_bytes += bytes.len() as u64;
+        self.report.chunks += 1;
+        self.sequence += 1;
+        self.chunk_version = self.acting.version();
+        self.out.rollouts.put(bytes).wait().map_err(bus_err)
+    }
+
+    fn publish_stats(&mut self, log: bool) -> Result<()> {
+        self.report.policy_version = self.acting.version();
+        let r = &self.report;
+        self.out.stats.put(component_stats(&self.id, r).encode_to_vec()).wait().map_err(bus_err)?;
+        if log {
             tracing::info!(
-                steps = report.steps,
-                steps_per_second = format!("{:.0}", report.steps_per_second()),
-                episodes = report.episodes,
-                chunks = report.chunks,
-                policy_version = report.policy_version,
+                steps = r.steps,
+                steps_per_second = format!("{:.0}", r.steps_per_second()),
+                episodes = r.episodes,
+                chunks = r.chunks,
+                policy_version = r.policy_version,
                 "acting"
             );
         }
+        Ok(())
     }
-    report.seconds = started.elapsed().as_secs_f64();
-    if pending.iter().any(|p| !p.steps.is_empty()) {
-        publish_chunk(&rollouts, &run, &id, &acting, &obs, &mut pending, &mut sequence, chunk_version, &mut report)?;
-    }
-    report.policy_version = acting.version();
-    stats.put(component_stats(&id, &report).encode_to_vec()).wait().map_err(bus_err)?;
-    drop(envs);
-    tracing::info!(
-        steps = report.steps,
-        steps_per_second = format!("{:.0}", report.steps_per_second()),
-        episodes = report.episodes,
-        chunks = report.chunks,
-        "actor stopped"
-    );
-    Ok(report)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn publish_chunk(
-    publisher: &zenoh::pubsub::Publisher<'_>,
-    run: &RunId,
-    id: &ComponentId,
-    acting: &Acting,
-    obs: &[EnvObs],
-    pending: &mut [Pending],
-    sequence: &mut u64,
-    version: u64,
-    report: &mut ActorReport,
-) -> Result<()> {
-    let refs: Vec<&EnvObs> = obs.iter().collect();
-    let last_values = acting.values(&refs)?;
-    let envs = pending
-        .iter_mut()
-        .zip(obs)
-        .zip(last_values)
-        .enumerate()
-        .map(|(i, ((p, o), last_value))| EnvSteps {
-            env_index: i as u32,
-            steps: std::mem::take(&mut p.steps),
-            last_value,
-            last_frames: o.frames.clone(),
-            last_vector_obs: o.vector.clone(),
-        })
-        .collect();
-    let chunk = RolloutChunk {
-        actor_id: id.to_string(),
-        run_id: run.to_string(),
-        sequence: *sequence,
-        policy_version: version,
-        envs,
-    };
-    let bytes = chunk.encode_to_vec();
-    report.rollout_bytes += bytes.len() as u64;
-    report.chunks += 1;
-    *sequence += 1;
-    publisher.put(bytes).wait().map_err(bus_err)
 }
 
 fn summary(run: &RunId, id: &ComponentId, env: usize, episode: u64, e: &EpisodeStats, version: u64) -> EpisodeSummary {

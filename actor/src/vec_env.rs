@@ -1,9 +1,11 @@
 //! `k` environments stepping in parallel, one thread each.
 //!
-//! Every step the actor hands one action to each environment and collects
-//! all outcomes, so the policy can act on the whole batch at once. ViZDoom
-//! releases the GIL inside `make_action` and runs its engine in its own
-//! process, so the engines of one actor work at the same time.
+//! The actor hands an action to any environment that waits for one and
+//! collects outcomes as they come, so no environment waits for the slowest
+//! (a lock-step barrier cost 30 % of the steps/s with two deathmatches,
+//! measured here: engines' step times vary a lot). ViZDoom releases the GIL
+//! inside `make_action` and runs its engine in its own process, so the
+//! engines of one actor work at the same time.
 //!
 //! An environment whose step fails (an engine that died, a Gymnasium error)
 //! is started again in its thread; the actor hears [`Outcome::Restarted`]
@@ -43,13 +45,13 @@ enum Reply {
 
 struct Worker {
     commands: Sender<Command>,
-    replies: Receiver<Reply>,
     thread: Option<JoinHandle<()>>,
 }
 
 /// The environments of one actor.
 pub struct VecEnv {
     workers: Vec<Worker>,
+    replies: Receiver<(usize, Reply)>,
     spec: NetworkSpec,
 }
 
@@ -69,15 +71,22 @@ fn restart(config: &EnvConfig, seed: u64, attempt: &mut u64, max_restarts: u32, 
     Err(Error::Config(format!("the environment failed ({error}) and {max_restarts} restarts failed too: {last}")))
 }
 
-fn run_worker(config: EnvConfig, seed: u64, max_restarts: u32, commands: Receiver<Command>, replies: Sender<Reply>) {
+fn run_worker(
+    index: usize,
+    config: EnvConfig,
+    seed: u64,
+    max_restarts: u32,
+    commands: Receiver<Command>,
+    replies: Sender<(usize, Reply)>,
+) {
     let started = Env::start(&config, seed).and_then(|mut env| env.reset().map(|obs| (env, obs)));
     let mut env = match started {
         Ok((env, obs)) => {
-            let _ = replies.send(Reply::Started(Ok((env.spec(), obs))));
+            let _ = replies.send((index, Reply::Started(Ok((env.spec(), obs)))));
             Some(env)
         }
         Err(e) => {
-            let _ = replies.send(Reply::Started(Err(e)));
+            let _ = replies.send((index, Reply::Started(Err(e))));
             return;
         }
     };
@@ -97,7 +106,7 @@ fn run_worker(config: EnvConfig, seed: u64, max_restarts: u32, commands: Receive
             }
         };
         let failed = done.is_err();
-        if replies.send(Reply::Done(done)).is_err() || failed {
+        if replies.send((index, Reply::Done(done))).is_err() || failed {
             break;
         }
     }
@@ -109,33 +118,35 @@ impl VecEnv {
     /// and returns them with each one's first observation.
     pub fn start(config: &EnvConfig, n: usize, seed: u64, max_restarts: u32) -> Result<(Self, Vec<EnvObs>)> {
         config.validate()?;
+        let (reply_tx, replies) = channel();
         let mut workers = Vec::with_capacity(n);
         for i in 0..n {
             let (commands, command_rx) = channel();
-            let (reply_tx, replies) = channel();
-            let config = config.clone();
+            let (config, reply_tx) = (config.clone(), reply_tx.clone());
             let env_seed = seed.wrapping_add(i as u64);
             let thread = std::thread::Builder::new()
                 .name(format!("env-{i}"))
-                .spawn(move || run_worker(config, env_seed, max_restarts, command_rx, reply_tx))
+                .spawn(move || run_worker(i, config, env_seed, max_restarts, command_rx, reply_tx))
                 .map_err(|e| Error::Config(format!("cannot start an environment thread: {e}")))?;
-            workers.push(Worker { commands, replies, thread: Some(thread) });
+            workers.push(Worker { commands, thread: Some(thread) });
         }
-        let mut first = Vec::with_capacity(n);
-        let mut spec = None;
-        for (i, w) in workers.iter().enumerate() {
-            let Ok(Reply::Started(started)) = w.replies.recv() else {
-                return Err(Error::Config(format!("environment {i} stopped while starting")));
+        drop(reply_tx);
+        let mut first: Vec<Option<EnvObs>> = vec![None; n];
+        let mut spec: Option<NetworkSpec> = None;
+        for _ in 0..n {
+            let Ok((i, Reply::Started(started))) = replies.recv() else {
+                return Err(Error::Config("an environment stopped while starting".into()));
             };
-            let (s, obs) = started?;
+            let (s, obs) = started.map_err(|e| Error::Config(format!("environment {i}: {e}")))?;
             if spec.as_ref().is_some_and(|p| *p != s) {
                 return Err(Error::Config(format!("environment {i} needs a different network ({s:?})")));
             }
             spec = Some(s);
-            first.push(obs);
+            first[i] = Some(obs);
         }
         let spec = spec.ok_or_else(|| Error::Config("an actor needs at least one environment".into()))?;
-        Ok((Self { workers, spec }, first))
+        let first = first.into_iter().map(Option::unwrap_or_default).collect();
+        Ok((Self { workers, replies, spec }, first))
     }
 
     /// The network the environments need.
@@ -153,22 +164,23 @@ impl VecEnv {
         self.workers.is_empty()
     }
 
-    /// Plays `actions[i]` in environment `i`, all at once.
-    pub fn step(&mut self, actions: &[usize]) -> Result<Vec<Outcome>> {
-        if actions.len() != self.workers.len() {
-            return Err(Error::Config(format!("{} actions for {} environments", actions.len(), self.workers.len())));
+    /// Starts environment `i` on `action`; its outcome comes from [`VecEnv::next`].
+    pub fn dispatch(&self, i: usize, action: usize) -> Result<()> {
+        let w = self.workers.get(i).ok_or_else(|| Error::Config(format!("no environment {i}")))?;
+        w.commands.send(Command::Step(action)).map_err(|_| Error::Config(format!("environment {i} has stopped")))
+    }
+
+    /// The next finished step of any environment, waiting at most `timeout`
+    /// (`None` when nothing finished in time).
+    pub fn next(&self, timeout: std::time::Duration) -> Result<Option<(usize, Outcome)>> {
+        match self.replies.recv_timeout(timeout) {
+            Ok((i, Reply::Done(outcome))) => Ok(Some((i, outcome?))),
+            Ok((i, Reply::Started(_))) => Err(Error::Config(format!("environment {i} started twice"))),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Ok(None),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                Err(Error::Config("every environment has stopped".into()))
+            }
         }
-        for (i, (w, &a)) in self.workers.iter().zip(actions).enumerate() {
-            w.commands.send(Command::Step(a)).map_err(|_| Error::Config(format!("environment {i} has stopped")))?;
-        }
-        self.workers
-            .iter()
-            .enumerate()
-            .map(|(i, w)| match w.replies.recv() {
-                Ok(Reply::Done(outcome)) => outcome,
-                _ => Err(Error::Config(format!("environment {i} stopped mid-step"))),
-            })
-            .collect()
     }
 }
 

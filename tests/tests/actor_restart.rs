@@ -80,7 +80,8 @@ fn a_killed_engine_is_restarted_and_its_episode_dropped() {
     assert_eq!((report.restarts, report.episodes_dropped), (1, 1));
     assert_eq!(report.steps_per_env, 400);
     let chunks = chunks.lock().unwrap();
-    assert_eq!(chunks.iter().map(|c| c.sequence).collect::<Vec<_>>(), (0..10).collect::<Vec<u64>>());
+    assert_eq!(chunks.len() as u64, report.chunks);
+    assert_eq!(chunks.iter().map(|c| c.sequence).collect::<Vec<_>>(), (0..report.chunks).collect::<Vec<u64>>());
     let steps: Vec<_> = chunks.iter().flat_map(|c| c.envs[0].steps.iter()).collect();
     // The steps of the broken episode still in the open chunk are gone; the
     // stream goes on with a fresh trajectory.
