@@ -5,14 +5,14 @@
 use segdoom_policy::obs::preprocess;
 use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
 use segdoom_proto::v1::PolicyWeights;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::env::EnvObs;
 use crate::{Error, Result};
 
 /// Which policy acts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum PolicyKind {
     /// The thesis network (or SB3's MLP for vectors), weights from the learner.

@@ -8,7 +8,7 @@ use std::time::Instant;
 use segdoom_codec::{ImageCodec, MaskShape, encode_image};
 use segdoom_policy::{NetworkSpec, Representation};
 use segdoom_proto::v1::{EncodedFrame, GameVariables};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::game::{DoomGame, GameConfig};
 use crate::gym::{GymConfig, GymEnv, GymObs, ObsKind};
@@ -17,7 +17,7 @@ use crate::reward::{RewardConfig, RewardShaper, Vars};
 use crate::{Error, Result, mask};
 
 /// Which environment an actor steps.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum EnvConfig {
     /// A ViZDoom deathmatch (the thesis game).
@@ -33,7 +33,7 @@ impl Default for EnvConfig {
 }
 
 /// A deathmatch: the game, the reward and what the agent sees.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DoomEnvConfig {
     /// What the policy sees: `rgb`, `ss`, `rgb_ss` or `ss_stack`.
@@ -58,6 +58,15 @@ impl Default for DoomEnvConfig {
 }
 
 impl EnvConfig {
+    /// The network this environment needs (a Gymnasium environment is made
+    /// once to read its spaces).
+    pub fn spec(&self) -> Result<NetworkSpec> {
+        match self {
+            Self::Doom(d) => Ok(doom_spec(d)),
+            Self::Gym(g) => Ok(GymRunner::start(g, 0)?.spec()),
+        }
+    }
+
     /// Checks what can be checked before an environment starts.
     pub fn validate(&self) -> Result<()> {
         match self {
@@ -189,6 +198,10 @@ impl Env {
     }
 }
 
+fn doom_spec(d: &DoomEnvConfig) -> NetworkSpec {
+    NetworkSpec::thesis(d.representation, d.stack).with_frame(d.game.height, d.game.width)
+}
+
 /// Statistics of the running episode.
 #[derive(Debug, Clone)]
 struct Tracker {
@@ -259,8 +272,7 @@ impl DoomEnv {
 
     /// The network for this game.
     pub fn spec(&self) -> NetworkSpec {
-        let g = &self.config.game;
-        NetworkSpec::thesis(self.config.representation, self.config.stack).with_frame(g.height, g.width)
+        doom_spec(&self.config)
     }
 
     /// The engine.

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use pyo3::prelude::*;
 use pyo3::types::PyList;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::reward::Vars;
 use crate::{Error, Result, actions};
@@ -74,7 +74,7 @@ pub fn vars_from(values: &[f64]) -> Result<Vars> {
 }
 
 /// How to run the game. Defaults are the thesis values.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GameConfig {
     /// The WAD; `None` uses `multi_deathmatch.wad` bundled with vizdoom.

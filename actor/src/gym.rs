@@ -8,12 +8,12 @@
 //! read through one of its keys, `screen` unless configured otherwise.
 
 use pyo3::prelude::*;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
 /// Which Gymnasium environment to run.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GymConfig {
     /// The id passed to `gymnasium.make` (e.g. `CartPole-v1`, `VizdoomBasic-v1`).

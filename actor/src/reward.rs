@@ -28,7 +28,7 @@
 //! In evaluation mode the reward is the frags gained this step, so an
 //! episode's return is its final frag count (the thesis' score).
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// Number of ViZDoom ammo (and weapon) variables: AMMO0..AMMO9.
 pub const AMMO_TYPES: usize = 10;
@@ -66,7 +66,7 @@ pub struct Vars {
 }
 
 /// Reward constants and switches. Defaults are the thesis values.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RewardConfig {
     /// Per frag gained (thesis: +1).

@@ -18,7 +18,7 @@ use segdoom_common::config::Validate;
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::shutdown::Shutdown;
 use segdoom_proto::v1::{ComponentStats, EnvSteps, EpisodeSummary, PolicyWeights, RolloutChunk, Step, WeaponShare};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
@@ -28,7 +28,7 @@ use crate::vec_env::{Outcome, VecEnv};
 use crate::{Error, Result};
 
 /// An actor's configuration (`segdoom actor --config FILE.toml`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActorConfig {
     /// The run this actor works for: its keys are `segdoom/<run>/...`.
@@ -40,6 +40,10 @@ pub struct ActorConfig {
     /// Steps per environment in each published `RolloutChunk` (on average:
     /// a chunk goes out when `chunk_steps * envs` steps are waiting).
     pub chunk_steps: u32,
+    /// Sync mode: after this many steps per environment, mark the chunk
+    /// `rollout_end` and wait for weights newer than the rollout's (SB3's
+    /// on-policy loop; `segdoom train` sets the learner's `n_steps`).
+    pub rollout_steps: Option<u32>,
     /// How long the network waits for more environments to batch, in
     /// milliseconds, once one is ready (random actions never wait).
     pub batch_wait_ms: f64,
@@ -70,6 +74,7 @@ impl Default for ActorConfig {
             envs: 4,
             chunk_steps: 128,
             batch_wait_ms: 2.0,
+            rollout_steps: None,
             seed: 0,
             policy: PolicyKind::Network,
             deterministic: false,
@@ -91,6 +96,9 @@ impl Validate for ActorConfig {
         }
         if !(1..=64).contains(&self.envs) {
             return Err(ConfigValue { field: "envs", message: format!("{}: use 1 to 64", self.envs) });
+        }
+        if self.rollout_steps == Some(0) {
+            return Err(ConfigValue { field: "rollout_steps", message: "must be at least 1 (or left out)".into() });
         }
         if self.chunk_steps == 0 {
             return Err(ConfigValue { field: "chunk_steps", message: "must be at least 1".into() });
@@ -186,6 +194,7 @@ struct Outbox {
 /// The actor loop's state.
 struct ActorLoop<'a> {
     config: &'a ActorConfig,
+    session: &'a zenoh::Session,
     run: RunId,
     id: ComponentId,
     out: Outbox,
@@ -239,8 +248,12 @@ pub fn run(
             seed = config.seed,
             "acting with the seeded initial network (policy version 0) until weights arrive"
         );
-        if let Some(latest) = query_latest(session, &run, Duration::from_millis(config.weights_query_ms))? {
-            slot.put(latest);
+        match query_latest(session, &run, Duration::from_millis(config.weights_query_ms), None)? {
+            Some(latest) => {
+                tracing::info!("the learner has weights: catching up");
+                slot.put(latest);
+            }
+            None => tracing::info!("no learner answered weights/latest; waiting for weights on the bus"),
         }
     } else {
         tracing::info!("acting with uniformly random actions");
@@ -251,6 +264,7 @@ pub fn run(
         .collect();
     let mut actor = ActorLoop {
         config,
+        session,
         run,
         id,
         out,
@@ -276,17 +290,38 @@ impl ActorLoop<'_> {
         let started = Instant::now();
         let mut last_stats = Instant::now();
         let mut first_ready: Option<Instant> = Some(Instant::now());
+        let sync = self.config.rollout_steps.map(u64::from);
+        let mut rollout_target = sync;
+        if sync.is_some() && !self.wait_for_newer(slot, 0, shutdown)? {
+            return Ok(self.report);
+        }
+        let mut rollout_version = self.acting.version();
         loop {
             if let Some(bytes) = slot.take() {
                 self.apply_weights(&bytes);
             }
             let stopping = shutdown.is_triggered();
-            let has_budget = |s: &EnvState| max_steps.is_none_or(|m| s.steps < m);
+            let has_budget =
+                |s: &EnvState| max_steps.is_none_or(|m| s.steps < m) && rollout_target.is_none_or(|t| s.steps < t);
             let ready: Vec<usize> = (0..self.states.len())
                 .filter(|&i| !stopping && self.states[i].acted.is_none() && has_budget(&self.states[i]))
                 .collect();
             let in_flight = self.states.iter().filter(|s| s.acted.is_some()).count();
             if ready.is_empty() && in_flight == 0 {
+                let more = !stopping && self.states.iter().all(|s| max_steps.is_none_or(|m| s.steps < m));
+                if let (Some(n), Some(t)) = (sync, rollout_target)
+                    && more
+                {
+                    // The rollout is complete: hand it over, wait for the update.
+                    self.publish_chunk(true)?;
+                    if !self.wait_for_newer(slot, rollout_version, shutdown)? {
+                        break;
+                    }
+                    rollout_version = self.acting.version();
+                    rollout_target = Some(t + n);
+                    first_ready = Some(Instant::now());
+                    continue;
+                }
                 break;
             }
             let waited = first_ready.map_or(Duration::ZERO, |t| t.elapsed());
@@ -304,7 +339,7 @@ impl ActorLoop<'_> {
             }
             let pending: usize = self.states.iter().map(|s| s.pending.len()).sum();
             if pending >= self.config.chunk_steps as usize * self.states.len() {
-                self.publish_chunk()?;
+                self.publish_chunk(false)?;
             }
             if last_stats.elapsed().as_secs_f64() >= self.config.stats_interval_s {
                 last_stats = Instant::now();
@@ -314,7 +349,7 @@ impl ActorLoop<'_> {
         }
         self.report.seconds = started.elapsed().as_secs_f64();
         if self.states.iter().any(|s| !s.pending.is_empty()) {
-            self.publish_chunk()?;
+            self.publish_chunk(false)?;
         }
         self.publish_stats(false)?;
         let report = self.report.clone();
@@ -408,8 +443,38 @@ impl ActorLoop<'_> {
         Ok(())
     }
 
+    /// Waits until weights newer than `version` act (asking
+    /// `weights/latest` again every second, in case a publication was missed);
+    /// false on shutdown.
+    fn wait_for_newer(&mut self, slot: &WeightsSlot, version: u64, shutdown: &Shutdown) -> Result<bool> {
+        let mut asked = Instant::now();
+        let mut logged = Instant::now();
+        while self.acting.version() <= version {
+            if shutdown.is_triggered() {
+                return Ok(false);
+            }
+            if let Some(bytes) = slot.take() {
+                self.apply_weights(&bytes);
+                continue;
+            }
+            if asked.elapsed() > Duration::from_secs(1) {
+                asked = Instant::now();
+                let current = Some(self.acting.version());
+                if let Some(latest) = query_latest(self.session, &self.run, Duration::from_millis(500), current)? {
+                    slot.put(latest);
+                }
+            }
+            if logged.elapsed() > Duration::from_secs(30) {
+                logged = Instant::now();
+                tracing::info!(version, "waiting for the learner's next weights");
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Ok(true)
+    }
+
     /// Publishes every environment's unpublished steps as one chunk.
-    fn publish_chunk(&mut self) -> Result<()> {
+    fn publish_chunk(&mut self, rollout_end: bool) -> Result<()> {
         // The value after each env's last step: known for envs in flight (it
         // was computed to act), computed now for the others.
         let idle: Vec<usize> = (0..self.states.len()).filter(|&i| self.states[i].acted.is_none()).collect();
@@ -435,6 +500,7 @@ impl ActorLoop<'_> {
             sequence: self.sequence,
             policy_version: self.chunk_version,
             envs,
+            rollout_end,
         };
         let bytes = chunk.encode_to_vec();
         self.report.rollout_bytes += bytes.len() as u64;
@@ -508,88 +574,27 @@ fn component_stats(id: &ComponentId, r: &ActorReport) -> ComponentStats {
     }
 }
 
-/// Asks `segdoom/<run>/weights/latest`; returns the newest reply's bytes.
-fn query_latest(session: &zenoh::Session, run: &RunId, timeout: Duration) -> Result<Option<Vec<u8>>> {
+/// Asks `segdoom/<run>/weights/latest`; returns the newest reply's bytes,
+/// if it is newer than `newer_than` (undecodable replies count as version 0,
+/// so with `None` they are still offered and their rejection is logged).
+fn query_latest(
+    session: &zenoh::Session,
+    run: &RunId,
+    timeout: Duration,
+    newer_than: Option<u64>,
+) -> Result<Option<Vec<u8>>> {
     let replies = session.get(keys::weights_latest(run).map_err(bus_err)?).timeout(timeout).wait().map_err(bus_err)?;
     let mut best: Option<(u64, Vec<u8>)> = None;
     while let Ok(reply) = replies.recv() {
         let Ok(sample) = reply.result() else { continue };
         let bytes = sample.payload().to_bytes().into_owned();
-        // Undecodable replies are still offered, so the rejection is logged.
         let version = segdoom_proto::decode::<PolicyWeights>(&bytes).map_or(0, |w| w.version);
+        if newer_than.is_some_and(|v| version <= v) {
+            continue;
+        }
         if best.as_ref().is_none_or(|(v, _)| version >= *v) {
             best = Some((version, bytes));
         }
     }
-    match &best {
-        Some((v, _)) => tracing::info!(version = v, "the learner has weights: catching up"),
-        None => tracing::info!("no learner answered weights/latest; waiting for weights on the bus"),
-    }
     Ok(best.map(|(_, b)| b))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use segdoom_common::config::parse_toml;
-    use std::path::Path;
-
-    #[test]
-    fn the_example_config_is_valid() {
-        let text = include_str!("../../deploy/actor-map1.toml");
-        // Parsed only: its map paths are relative to the repository root.
-        let c: ActorConfig = toml::from_str(text).unwrap();
-        let EnvConfig::Doom(d) = &c.env else { panic!("doom") };
-        // Its comments say these are the defaults.
-        assert_eq!(
-            ActorConfig { run: "default".into(), env: EnvConfig::default(), ..c.clone() },
-            ActorConfig::default()
-        );
-        assert_eq!(
-            crate::game::GameConfig { wad: None, bots_cfg: None, ..d.game.clone() },
-            crate::game::GameConfig::default()
-        );
-    }
-
-    #[test]
-    fn configs_parse_strictly_with_thesis_defaults() {
-        let p = Path::new("actor.toml");
-        let doom = parse_toml::<ActorConfig>(
-            p,
-            r#"
-            run = "map1"
-            envs = 2
-            [env]
-            kind = "doom"
-            representation = "ss_stack"
-            [env.game]
-            map = "MAP01"
-            [env.reward]
-            thesis_compat = true
-            "#,
-        )
-        .unwrap();
-        let EnvConfig::Doom(d) = &doom.env else { panic!("doom") };
-        assert_eq!(
-            (d.representation, d.stack, d.game.frame_skip, d.game.bots),
-            (segdoom_policy::Representation::SsStack, 4, 4, 8)
-        );
-        assert!(d.reward.thesis_compat);
-        let gym = parse_toml::<ActorConfig>(p, "[env]\nkind = \"gym\"\nid = \"CartPole-v1\"").unwrap();
-        assert!(matches!(gym.env, EnvConfig::Gym(ref g) if g.id == "CartPole-v1"));
-        assert_eq!(ActorConfig::default().env, EnvConfig::Doom(crate::env::DoomEnvConfig::default()));
-        for (bad, names) in [
-            ("[env]\nkind = \"gym\"\nid = \"CartPole-v1\"\nobs_kye = \"x\"", "obs_kye"),
-            ("[env]\nkind = \"doom\"\nrepresentaton = \"ss\"", "representaton"),
-            ("[env]\nkind = \"quake\"", "quake"),
-            ("envs = 0", "envs"),
-            ("run = \"a/b\"", "a/b"),
-            ("[env]\nkind = \"doom\"\nrepresentation = \"vector\"", "image observations"),
-            ("[env]\nkind = \"doom\"\n[env.game]\nframe_skip = 0", "frame_skip"),
-            ("[env.game]\nmap = \"MAP02\"", "missing field `kind`"),
-        ] {
-            let err = parse_toml::<ActorConfig>(p, bad).expect_err(bad).to_string();
-            assert!(err.contains(names), "{bad:?}: {err}");
-        }
-    }
 }

@@ -1,5 +1,49 @@
-//! segdoom learner: PPO over a compressed rollout buffer, weight broadcast,
-//! checkpoints and metrics.
+//! segdoom learner: PPO with Stable-Baselines3's semantics over a compressed
+//! rollout buffer, weight broadcast, checkpoints and metrics.
 //!
-//! Empty until issue 4 lands; the crate exists so the workspace layout (and
-//! the rule that the actor never depends on the learner) is fixed from the start.
+//! # Layout
+//! - [`service`]: the learner process on the bus (sync mode).
+//! - [`buffer`]: rollouts kept in their wire encoding, decoded per minibatch.
+//! - [`gae`]: advantages per actor-environment stream, SB3's way.
+//! - [`ppo`]: the losses and one gradient step; [`update`]: the epochs.
+//! - [`adam`]: Adam on tensors, with saveable moments.
+//! - [`checkpoint`], [`metrics`] (CSV), [`tb`] (TensorBoard event files).
+
+// Tests may panic on failure; library code may not.
+#![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
+
+pub mod adam;
+pub mod buffer;
+pub mod checkpoint;
+pub mod gae;
+pub mod metrics;
+pub mod ppo;
+pub mod service;
+pub mod tb;
+pub mod update;
+
+/// Errors of the learner.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A setting is invalid.
+    #[error("learner config: {0}")]
+    Config(String),
+    /// Rollout data does not fit the network.
+    #[error("rollout: {0}")]
+    Rollout(String),
+    /// A checkpoint could not be written or read.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    /// Metrics could not be written.
+    #[error("metrics: {0}")]
+    Metrics(String),
+    /// The bus failed.
+    #[error("bus: {0}")]
+    Bus(String),
+    /// libtorch failed.
+    #[error(transparent)]
+    Torch(#[from] tch::TchError),
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -30,6 +30,10 @@ pub struct ActorArgs {
     /// Seed of the environments and the initial network [default: the config's, or 0].
     #[arg(long)]
     seed: Option<u64>,
+    /// Stop when standard input closes (how `segdoom train` stops its actors,
+    /// and why they stop if it dies).
+    #[arg(long, hide = true)]
+    stop_on_stdin_eof: bool,
     #[command(flatten)]
     bus: BusArgs,
 }
@@ -67,6 +71,14 @@ pub fn actor(args: ActorArgs) -> anyhow::Result<()> {
     let report: ActorReport = runtime.block_on(async {
         let session = args.bus.open().await?;
         let (trigger, shutdown) = Shutdown::new();
+        if args.stop_on_stdin_eof {
+            let t = trigger.clone();
+            std::thread::spawn(move || {
+                let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
+                tracing::info!("standard input closed: stopping");
+                t.trigger();
+            });
+        }
         trigger_on_signals(trigger);
         let steps = args.steps;
         let report = tokio::task::spawn_blocking(move || {

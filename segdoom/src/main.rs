@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 mod actor_cmd;
 mod bench_cmd;
 mod codec_cmd;
+mod train_cmd;
 
 /// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
 /// segmentation, as a distributed actor-learner system over zenoh.
@@ -37,6 +38,9 @@ enum Command {
     /// and episode summaries published on segdoom/<run>/..., weights read from
     /// the bus. Stops at --steps or on Ctrl-C/SIGTERM, closing every engine.
     Actor(actor_cmd::ActorArgs),
+    /// Train: a PPO learner and N actor processes on loopback zenoh, one progress
+    /// bar; Ctrl-C leaves a resumable checkpoint in the run directory.
+    Train(train_cmd::TrainArgs),
     /// Benchmarks with their baselines measured in the same run.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -70,6 +74,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Codec(CodecCommand::Record(args)) => codec_cmd::record(args),
         Command::Codec(CodecCommand::Bench(args)) => codec_cmd::bench(args),
         Command::Actor(args) => actor_cmd::actor(args),
+        Command::Train(args) => train_cmd::train(args),
         Command::Bench(BenchCommand::Actor(args)) => bench_cmd::actor(args),
     }
 }

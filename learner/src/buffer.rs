@@ -1,0 +1,243 @@
+//! The compressed rollout buffer: observations stay in their wire encoding
+//! (segv1 masks, lz4 RGB) until a minibatch needs them, and decode straight
+//! into the batch. Each frame is kept once; SS(k) stacks are rebuilt at
+//! sample time from the last k masks of the episode (the first mask repeated
+//! at an episode start, as the actor's stack does).
+
+use std::collections::VecDeque;
+
+use segdoom_policy::obs::{decode_observation, preprocess};
+use segdoom_policy::{NetworkSpec, Representation};
+use segdoom_proto::v1::{EncodedFrame, Step};
+use tch::{Device, Tensor};
+
+use crate::gae::{Stream, bootstrapped_reward, gae};
+use crate::ppo::Minibatch;
+use crate::{Error, Result};
+
+/// What one stream leaves for the next rollout: its newest masks, so SS(k)
+/// stacks continue across the rollout boundary.
+#[derive(Debug, Clone, Default)]
+pub struct Carry {
+    masks: VecDeque<EncodedFrame>,
+}
+
+/// Memory of the buffer against the layouts it replaces (the thesis'
+/// comparison).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Memory {
+    /// Samples held.
+    pub samples: usize,
+    /// Bytes this buffer holds (encoded frames, vectors, per-sample scalars).
+    pub bytes: usize,
+    /// Raw uint8 observations for the same samples (C x H x W each).
+    pub raw_uint8_bytes: usize,
+    /// SB3's float32 observation buffer for the same samples.
+    pub sb3_float32_bytes: usize,
+}
+
+/// One rollout, ready for PPO epochs.
+#[derive(Debug, Default)]
+pub struct Rollout {
+    spec: Option<NetworkSpec>,
+    frames: Vec<EncodedFrame>,
+    /// Per sample, `frames_per_obs` indices into `frames`.
+    obs_frames: Vec<u32>,
+    frames_per_obs: usize,
+    vectors: Vec<f32>,
+    /// Actions.
+    pub actions: Vec<i64>,
+    /// Behaviour log-probabilities.
+    pub log_probs: Vec<f32>,
+    /// Behaviour values.
+    pub values: Vec<f32>,
+    /// GAE advantages.
+    pub advantages: Vec<f32>,
+    /// Returns (advantages + values).
+    pub returns: Vec<f32>,
+}
+
+impl Rollout {
+    /// An empty rollout for `spec`.
+    pub fn new(spec: NetworkSpec) -> Self {
+        let frames_per_obs = match spec.representation {
+            Representation::Rgb | Representation::Ss => 1,
+            Representation::RgbSs => 2,
+            Representation::SsStack => spec.stack as usize,
+            Representation::Vector => 0,
+        };
+        Self { spec: Some(spec), frames_per_obs, ..Self::default() }
+    }
+
+    fn spec(&self) -> Result<&NetworkSpec> {
+        self.spec.as_ref().ok_or_else(|| Error::Rollout("a rollout without a network spec".into()))
+    }
+
+    /// Samples held.
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    fn push_frame(&mut self, f: EncodedFrame) -> u32 {
+        self.frames.push(f);
+        (self.frames.len() - 1) as u32
+    }
+
+    /// Adds one environment's consecutive steps (oldest first) and computes
+    /// their advantages. `last_value` is the value of the observation after
+    /// the last step; `carry` links this stream to its previous rollout.
+    pub fn add_stream(
+        &mut self,
+        steps: &[Step],
+        last_value: f32,
+        carry: &mut Carry,
+        gamma: f32,
+        lambda: f32,
+    ) -> Result<()> {
+        let spec = self.spec()?.clone();
+        let k = spec.stack.max(1) as usize;
+        // Mask indices of the current episode, newest last (SS(k) only).
+        let mut history: VecDeque<u32> = VecDeque::with_capacity(k);
+        if spec.representation == Representation::SsStack && steps.first().is_some_and(|s| !s.episode_start) {
+            for m in std::mem::take(&mut carry.masks) {
+                let i = self.push_frame(m);
+                history.push_back(i);
+            }
+        }
+        let mut stream = Stream { last_value, ..Stream::default() };
+        for (t, s) in steps.iter().enumerate() {
+            self.push_obs(&spec, s, &mut history, k)?;
+            let next_starts = steps.get(t + 1).is_some_and(|n| n.episode_start);
+            // A step followed by a new trajectory without an end was cut off
+            // (its episode was dropped): bootstrap it from its own value.
+            let cut = next_starts && !s.terminated && !s.truncated;
+            let reward = if cut {
+                s.reward + gamma * s.value
+            } else {
+                bootstrapped_reward(s.reward, s.truncated, s.bootstrap_value, gamma)
+            };
+            stream.rewards.push(reward);
+            stream.values.push(s.value);
+            stream.dones.push(s.terminated || s.truncated || cut);
+            self.actions.push(i64::from(s.action));
+            self.log_probs.push(s.log_prob);
+            self.values.push(s.value);
+        }
+        let (adv, ret) = gae(&stream, gamma, lambda);
+        self.advantages.extend(adv);
+        self.returns.extend(ret);
+        if spec.representation == Representation::SsStack {
+            carry.masks = history.iter().skip(1).map(|&i| self.frames[i as usize].clone()).collect();
+        }
+        Ok(())
+    }
+
+    fn push_obs(&mut self, spec: &NetworkSpec, s: &Step, history: &mut VecDeque<u32>, k: usize) -> Result<()> {
+        match spec.representation {
+            Representation::Vector => {
+                if s.vector_obs.len() != spec.obs_dim as usize {
+                    return Err(Error::Rollout(format!(
+                        "a vector observation of {} values, the network takes {}",
+                        s.vector_obs.len(),
+                        spec.obs_dim
+                    )));
+                }
+                self.vectors.extend_from_slice(&s.vector_obs);
+            }
+            Representation::SsStack => {
+                let [mask] = s.frames.as_slice() else {
+                    return Err(Error::Rollout(format!("an SS(k) step carries 1 mask, not {}", s.frames.len())));
+                };
+                let i = self.push_frame(mask.clone());
+                if s.episode_start || history.is_empty() {
+                    history.clear();
+                    history.extend(std::iter::repeat_n(i, k));
+                } else {
+                    if history.len() == k {
+                        history.pop_front();
+                    }
+                    history.push_back(i);
+                    while history.len() < k {
+                        let first = history[0];
+                        history.push_front(first);
+                    }
+                }
+                self.obs_frames.extend(history.iter().copied());
+            }
+            _ => {
+                if s.frames.len() != self.frames_per_obs {
+                    return Err(Error::Rollout(format!(
+                        "a step with {} frames, {:?} needs {}",
+                        s.frames.len(),
+                        spec.representation,
+                        self.frames_per_obs
+                    )));
+                }
+                for f in &s.frames {
+                    let i = self.push_frame(f.clone());
+                    self.obs_frames.push(i);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The minibatch of samples `idx`, observations decoded into the batch.
+    pub fn minibatch(&self, idx: &[usize], device: Device) -> Result<Minibatch> {
+        let spec = self.spec()?;
+        let n = idx.len() as i64;
+        let obs = if spec.representation == Representation::Vector {
+            let d = spec.obs_dim as usize;
+            let flat: Vec<f32> = idx.iter().flat_map(|&i| self.vectors[i * d..(i + 1) * d].iter().copied()).collect();
+            Tensor::from_slice(&flat).view([n, d as i64]).to_device(device)
+        } else {
+            let c = spec.channels() as usize;
+            let plane = (spec.height * spec.width) as usize;
+            let mut bytes = vec![0u8; idx.len() * c * plane];
+            let mut scratch = Vec::new();
+            let mut frames = Vec::with_capacity(self.frames_per_obs);
+            for (&i, out) in idx.iter().zip(bytes.chunks_exact_mut(c * plane)) {
+                frames.clear();
+                let ids = &self.obs_frames[i * self.frames_per_obs..(i + 1) * self.frames_per_obs];
+                frames.extend(ids.iter().map(|&f| self.frames[f as usize].clone()));
+                decode_observation(spec, &frames, out, &mut scratch).map_err(|e| Error::Rollout(e.to_string()))?;
+            }
+            let t = Tensor::from_slice(&bytes).view([n, c as i64, i64::from(spec.height), i64::from(spec.width)]);
+            preprocess(spec, &t.to_device(device))
+        };
+        let pick_f = |v: &[f32]| Tensor::from_slice(&idx.iter().map(|&i| v[i]).collect::<Vec<_>>()).to_device(device);
+        Ok(Minibatch {
+            obs,
+            actions: Tensor::from_slice(&idx.iter().map(|&i| self.actions[i]).collect::<Vec<_>>()).to_device(device),
+            old_log_prob: pick_f(&self.log_probs),
+            old_values: pick_f(&self.values),
+            advantages: pick_f(&self.advantages),
+            returns: pick_f(&self.returns),
+        })
+    }
+
+    /// What the buffer holds against raw uint8 and SB3's float32 layouts.
+    pub fn memory(&self) -> Memory {
+        let Some(spec) = &self.spec else { return Memory::default() };
+        let per_obs = if spec.representation == Representation::Vector {
+            spec.obs_dim as usize
+        } else {
+            (spec.channels() * spec.height * spec.width) as usize
+        };
+        let scalars = self.len() * (8 + 4 * 4);
+        let frames: usize = self.frames.iter().map(|f| f.data.len() + 16).sum();
+        let bytes = frames + self.obs_frames.len() * 4 + self.vectors.len() * 4 + scalars;
+        let raw = if spec.representation == Representation::Vector { 4 * per_obs } else { per_obs };
+        Memory {
+            samples: self.len(),
+            bytes,
+            raw_uint8_bytes: self.len() * raw,
+            sb3_float32_bytes: self.len() * 4 * per_obs,
+        }
+    }
+}

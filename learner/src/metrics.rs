@@ -1,0 +1,100 @@
+//! Training metrics: one CSV row and one TensorBoard event per update, under
+//! SB3's names where SB3 has them (`rollout/ep_rew_mean`, `train/approx_kl`,
+//! ...), plus frags, buffer bytes, policy lag and dropped samples.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use crate::service::Progress;
+use crate::tb::EventWriter;
+use crate::{Error, Result};
+
+/// The metric columns, in CSV order.
+pub const COLUMNS: [&str; 20] = [
+    "time/total_timesteps",
+    "time/fps",
+    "time/iterations",
+    "rollout/ep_rew_mean",
+    "rollout/ep_len_mean",
+    "rollout/frags_mean",
+    "train/approx_kl",
+    "train/clip_fraction",
+    "train/entropy_loss",
+    "train/value_loss",
+    "train/policy_gradient_loss",
+    "train/loss",
+    "train/explained_variance",
+    "train/learning_rate",
+    "train/clip_range",
+    "train/decode_fraction",
+    "buffer/bytes",
+    "buffer/raw_uint8_bytes",
+    "buffer/sb3_float32_bytes",
+    "train/dropped_samples",
+];
+
+/// CSV and TensorBoard writers of a run.
+pub struct Metrics {
+    csv: BufWriter<File>,
+    tb: EventWriter,
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+    move |e| Error::Metrics(format!("{}: {e}", path.display()))
+}
+
+impl Metrics {
+    /// `run_dir/metrics.csv` (appended on resume) and `run_dir/tb/`.
+    pub fn create(run_dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(run_dir).map_err(io(run_dir))?;
+        let path = run_dir.join("metrics.csv");
+        let fresh = !path.exists();
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path).map_err(io(&path))?;
+        let mut csv = BufWriter::new(file);
+        if fresh {
+            writeln!(csv, "{},train/policy_lag", COLUMNS.join(",")).map_err(io(&path))?;
+            csv.flush().map_err(io(&path))?;
+        }
+        let tb_dir = run_dir.join("tb");
+        let tb = EventWriter::create(&tb_dir).map_err(io(&tb_dir))?;
+        Ok(Self { csv, tb })
+    }
+
+    /// Records one update.
+    pub fn record(&mut self, p: &Progress, window: &super::service::EpisodeMeans, fps: f64) -> Result<()> {
+        let u = &p.last_update;
+        let m = &p.memory;
+        let opt = |v: Option<f64>| v.unwrap_or(f64::NAN);
+        let values: [f64; 20] = [
+            p.steps as f64,
+            fps,
+            p.updates as f64,
+            opt(p.ep_rew_mean),
+            opt(window.length),
+            opt(window.frags),
+            u.mean.approx_kl,
+            u.mean.clip_fraction,
+            u.mean.entropy_loss,
+            u.mean.value_loss,
+            u.mean.policy_gradient_loss,
+            u.mean.loss,
+            u.explained_variance,
+            u.learning_rate,
+            u.clip_range,
+            if u.seconds > 0.0 { u.decode_seconds / u.seconds } else { 0.0 },
+            m.bytes as f64,
+            m.raw_uint8_bytes as f64,
+            m.sb3_float32_bytes as f64,
+            p.dropped_samples as f64,
+        ];
+        let row: Vec<String> =
+            values.iter().map(|v| if v.is_finite() { format!("{v}") } else { String::new() }).collect();
+        // Sync mode: every sample is on-policy.
+        writeln!(self.csv, "{},0", row.join(",")).map_err(|e| Error::Metrics(e.to_string()))?;
+        self.csv.flush().map_err(|e| Error::Metrics(e.to_string()))?;
+        let mut scalars: Vec<(&str, f64)> = COLUMNS.iter().copied().zip(values).collect();
+        scalars.push(("train/policy_lag", 0.0));
+        self.tb.scalars(p.steps as i64, &scalars).map_err(|e| Error::Metrics(e.to_string()))
+    }
+}

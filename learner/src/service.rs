@@ -1,0 +1,430 @@
+//! The learner process: rollouts in, PPO updates, weights out.
+//!
+//! Sync mode (the thesis runs, SB3's loop spread over processes): actors
+//! collect `n_steps` per environment with the newest weights, mark their
+//! last chunk `rollout_end` and wait; once every live actor has delivered its
+//! rollout the learner updates and publishes the next version. Every sample
+//! is on-policy. Rollouts are kept per actor and environment, so GAE never
+//! runs across two streams; a gap in an actor's sequence numbers drops that
+//! actor's partial rollout (counted), never splices it.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, channel};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use prost::Message;
+use segdoom_common::keys::{self, ComponentKind, RunId};
+use segdoom_common::shutdown::Shutdown;
+use segdoom_policy::{NetworkSpec, Policy, SplitMix64};
+use segdoom_proto::v1::{EpisodeSummary, PolicyWeights, RolloutChunk, Step};
+use serde::{Deserialize, Serialize};
+use tch::Device;
+use zenoh::Wait;
+
+use crate::adam::Adam;
+use crate::buffer::{Carry, Memory, Rollout};
+use crate::checkpoint::{self, State};
+use crate::metrics::Metrics;
+use crate::ppo::PpoConfig;
+use crate::update::{UpdateStats, update};
+use crate::{Error, Result};
+
+/// The learner's configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// PPO hyperparameters (thesis defaults).
+    pub ppo: PpoConfig,
+    /// Seeds the initial network and the minibatch shuffling.
+    pub seed: u64,
+    /// Training device: `cpu`, `cuda`, `cuda:N` or `auto`.
+    pub device: String,
+    /// Checkpoint every this many updates (and on shutdown).
+    pub checkpoint_every: u32,
+    /// Actors to wait for before the first update.
+    pub min_actors: u32,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self { ppo: PpoConfig::default(), seed: 0, device: "cpu".into(), checkpoint_every: 10, min_actors: 1 }
+    }
+}
+
+/// What the learner reports after each update (and returns at the end).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Progress {
+    /// Policy version now published.
+    pub version: u64,
+    /// Environment steps trained on.
+    pub steps: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// Mean return of the last 100 episodes.
+    pub ep_rew_mean: Option<f64>,
+    /// Episodes seen.
+    pub episodes: u64,
+    /// Samples dropped (stale versions, sequence gaps, malformed chunks).
+    pub dropped_samples: u64,
+    /// The last update's buffer memory.
+    pub memory: Memory,
+    /// The last update's stats.
+    pub last_update: UpdateStats,
+}
+
+fn bus_err(e: impl std::fmt::Display) -> Error {
+    Error::Bus(e.to_string())
+}
+
+fn device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => Ok(Device::Cuda(0)),
+        "auto" => Ok(Device::cuda_if_available()),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(Device::Cuda)
+            .ok_or_else(|| Error::Config(format!("device {other:?}: use cpu, cuda, cuda:N or auto"))),
+    }
+}
+
+/// One actor environment's data of the running rollout.
+#[derive(Default)]
+struct StreamBuf {
+    steps: Vec<Step>,
+    last_value: f32,
+    carry: Carry,
+}
+
+/// Episodes' returns for `rollout/ep_rew_mean` (SB3 keeps the last 100).
+#[derive(Default)]
+struct EpisodeWindow {
+    returns: VecDeque<f64>,
+    lengths: VecDeque<f64>,
+    frags: VecDeque<f64>,
+    seen: u64,
+}
+
+impl EpisodeWindow {
+    fn push(&mut self, e: &EpisodeSummary) {
+        for (q, v) in [
+            (&mut self.returns, f64::from(e.total_reward)),
+            (&mut self.lengths, f64::from(e.length)),
+            (&mut self.frags, f64::from(e.frags)),
+        ] {
+            q.push_back(v);
+            if q.len() > 100 {
+                q.pop_front();
+            }
+        }
+        self.seen += 1;
+    }
+
+    fn mean(q: &VecDeque<f64>) -> Option<f64> {
+        (!q.is_empty()).then(|| q.iter().sum::<f64>() / q.len() as f64)
+    }
+
+    fn means(&self) -> EpisodeMeans {
+        EpisodeMeans {
+            reward: Self::mean(&self.returns),
+            length: Self::mean(&self.lengths),
+            frags: Self::mean(&self.frags),
+        }
+    }
+}
+
+/// Means over the last 100 episodes.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EpisodeMeans {
+    /// Mean return.
+    pub reward: Option<f64>,
+    /// Mean length.
+    pub length: Option<f64>,
+    /// Mean frags.
+    pub frags: Option<f64>,
+}
+
+/// What a learner trains and where its files go.
+#[derive(Debug, Clone, Copy)]
+pub struct Job<'a> {
+    /// The learner's settings.
+    pub config: &'a LearnerConfig,
+    /// The whole resolved config, saved with every checkpoint.
+    pub config_toml: &'a str,
+    /// The network the actors run.
+    pub spec: &'a NetworkSpec,
+    /// The run id.
+    pub run: &'a RunId,
+    /// Checkpoints and metrics go here.
+    pub run_dir: &'a Path,
+    /// Continue from `run_dir`'s checkpoint.
+    pub resume: bool,
+}
+
+/// Runs the learner until `total_steps` or shutdown; `on_update` sees every
+/// update's progress.
+pub fn run(
+    job: Job<'_>,
+    session: &zenoh::Session,
+    shutdown: &Shutdown,
+    on_update: &mut dyn FnMut(&Progress),
+) -> Result<Progress> {
+    let Job { config, config_toml, spec, run, run_dir, resume } = job;
+    let dev = device(&config.device)?;
+    let (policy, mut adam, state) = if resume {
+        let (p, a, s) = checkpoint::load(run_dir, dev)?;
+        if p.spec() != spec {
+            return Err(Error::Config(format!(
+                "the checkpoint in {} is for {:?}, the config asks for {spec:?}",
+                run_dir.display(),
+                p.spec()
+            )));
+        }
+        tracing::info!(version = s.version, steps = s.steps, "resuming from the checkpoint");
+        (p, a, s)
+    } else {
+        let p = Policy::new(spec.clone(), dev, config.seed).map_err(|e| Error::Config(e.to_string()))?;
+        let a = Adam::new(config.ppo.learning_rate);
+        (p, a, State { version: 1, config: config_toml.to_string(), ..State::default() })
+    };
+    let mut progress = Progress {
+        version: state.version,
+        steps: state.steps,
+        updates: state.updates,
+        episodes: state.episodes,
+        ..Progress::default()
+    };
+    let latest: Arc<Mutex<Vec<u8>>> = Arc::new(Mutex::new(Vec::new()));
+    let weights_pub = session.declare_publisher(keys::weights(run).map_err(bus_err)?).wait().map_err(bus_err)?;
+    let serve = latest.clone();
+    let _queryable = session
+        .declare_queryable(keys::weights_latest(run).map_err(bus_err)?)
+        .callback(move |q| {
+            let bytes = serve.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+            if !bytes.is_empty() {
+                let _ = q.reply(q.key_expr().clone(), bytes).wait();
+            }
+        })
+        .wait()
+        .map_err(bus_err)?;
+    let (chunk_tx, chunks): (_, Receiver<Vec<u8>>) = channel();
+    let _rollouts = session
+        .declare_subscriber(keys::rollout_all(run).map_err(bus_err)?)
+        .callback(move |s| {
+            let _ = chunk_tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .map_err(bus_err)?;
+    let (ep_tx, episodes): (_, Receiver<Vec<u8>>) = channel();
+    let _episodes = session
+        .declare_subscriber(keys::episode_all(run).map_err(bus_err)?)
+        .callback(move |s| {
+            let _ = ep_tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .map_err(bus_err)?;
+    let alive: Arc<Mutex<BTreeSet<String>>> = Arc::new(Mutex::new(BTreeSet::new()));
+    let a = alive.clone();
+    let _liveliness = session
+        .liveliness()
+        .declare_subscriber(keys::alive_all(run, ComponentKind::Actor).map_err(bus_err)?)
+        .history(true)
+        .callback(move |s| {
+            let id = s.key_expr().as_str().rsplit('/').next().unwrap_or_default().to_string();
+            let mut set = a.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+            match s.kind() {
+                zenoh::sample::SampleKind::Put => set.insert(id),
+                zenoh::sample::SampleKind::Delete => set.remove(&id),
+            };
+        })
+        .wait()
+        .map_err(bus_err)?;
+
+    let mut metrics = Metrics::create(run_dir)?;
+    let mut learner = Learner {
+        config,
+        config_toml,
+        spec,
+        run,
+        run_dir,
+        policy,
+        rng: SplitMix64(config.seed ^ 0x5eed_1ea2_0000_0000 ^ state.updates),
+        streams: BTreeMap::new(),
+        next_sequence: HashMap::new(),
+        done: BTreeSet::new(),
+        window: EpisodeWindow { seen: state.episodes, ..EpisodeWindow::default() },
+    };
+    let publish = |policy: &Policy, version: u64| -> Result<()> {
+        let bytes = PolicyWeights {
+            run_id: run.to_string(),
+            version,
+            safetensors: policy.to_safetensors().map_err(|e| Error::Config(e.to_string()))?.into(),
+            spec: Some(policy.spec().to_wire()),
+        }
+        .encode_to_vec();
+        *latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = bytes.clone();
+        weights_pub.put(bytes).wait().map_err(bus_err)
+    };
+    publish(&learner.policy, progress.version)?;
+    tracing::info!(version = progress.version, "published the initial weights; waiting for rollouts");
+    let started = Instant::now();
+    let steps_at_start = progress.steps;
+    let mut last_wait_log = Instant::now();
+    while !shutdown.is_triggered() && progress.steps < config.ppo.total_steps {
+        for bytes in episodes.try_iter() {
+            if let Ok(e) = segdoom_proto::decode::<EpisodeSummary>(&bytes) {
+                learner.window.push(&e);
+            }
+        }
+        match chunks.recv_timeout(Duration::from_millis(50)) {
+            Ok(bytes) => progress.dropped_samples += learner.accept(&bytes, progress.version),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        let live = alive.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+        // Data of actors that left is dropped: their rollout will not finish.
+        let gone: Vec<String> = learner.done.iter().filter(|a| !live.contains(*a)).cloned().collect();
+        for a in gone {
+            progress.dropped_samples += learner.drop_actor(&a);
+        }
+        let ready = live.len() >= config.min_actors.max(1) as usize && live.iter().all(|a| learner.done.contains(a));
+        if !ready {
+            if last_wait_log.elapsed() > Duration::from_secs(30) {
+                last_wait_log = Instant::now();
+                tracing::info!(actors = live.len(), finished = learner.done.len(), "waiting for rollouts");
+            }
+            continue;
+        }
+        let (rollout, samples) = learner.rollout()?;
+        let stats = update(&learner.policy, &mut adam, &rollout, &config.ppo, progress.steps, &mut learner.rng, dev)?;
+        progress.steps += samples;
+        progress.updates += 1;
+        progress.version += 1;
+        progress.memory = rollout.memory();
+        progress.last_update = stats;
+        progress.episodes = learner.window.seen;
+        let means = learner.window.means();
+        progress.ep_rew_mean = means.reward;
+        publish(&learner.policy, progress.version)?;
+        let fps = (progress.steps - steps_at_start) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        metrics.record(&progress, &means, fps)?;
+        on_update(&progress);
+        if progress.updates.is_multiple_of(u64::from(config.checkpoint_every.max(1))) {
+            learner.save(&adam, &progress)?;
+        }
+    }
+    learner.save(&adam, &progress)?;
+    tracing::info!(version = progress.version, steps = progress.steps, dir = %checkpoint::dir(run_dir).display(), "learner stopped; checkpoint written");
+    Ok(progress)
+}
+
+struct Learner<'a> {
+    config: &'a LearnerConfig,
+    config_toml: &'a str,
+    spec: &'a NetworkSpec,
+    run: &'a RunId,
+    run_dir: &'a Path,
+    policy: Policy,
+    rng: SplitMix64,
+    /// (actor, env) -> this rollout's steps.
+    streams: BTreeMap<(String, u32), StreamBuf>,
+    next_sequence: HashMap<String, u64>,
+    /// Actors whose rollout for the current version is complete.
+    done: BTreeSet<String>,
+    window: EpisodeWindow,
+}
+
+impl Learner<'_> {
+    /// Takes a chunk in; returns the samples it had to drop.
+    fn accept(&mut self, bytes: &[u8], version: u64) -> u64 {
+        let chunk = match segdoom_proto::decode::<RolloutChunk>(bytes) {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::warn!(error = %e, "dropped a malformed RolloutChunk");
+                return 0;
+            }
+        };
+        let samples: u64 = chunk.envs.iter().map(|e| e.steps.len() as u64).sum();
+        if chunk.run_id != self.run.as_str() {
+            tracing::warn!(run = chunk.run_id, "dropped a chunk of another run");
+            return samples;
+        }
+        let actor = chunk.actor_id.clone();
+        let mut dropped = 0;
+        if let Some(&want) = self.next_sequence.get(&actor)
+            && chunk.sequence != want
+        {
+            tracing::warn!(actor, got = chunk.sequence, want, "sequence gap: dropping the actor's partial rollout");
+            dropped += self.drop_actor(&actor);
+        }
+        self.next_sequence.insert(actor.clone(), chunk.sequence + 1);
+        for env in chunk.envs {
+            let buf = self.streams.entry((actor.clone(), env.env_index)).or_default();
+            for s in env.steps {
+                // Sync: only samples of the current policy are on-policy.
+                if s.policy_version == version {
+                    buf.steps.push(s);
+                } else {
+                    dropped += 1;
+                }
+            }
+            buf.last_value = env.last_value;
+        }
+        if dropped > 0 {
+            tracing::debug!(actor, dropped, version, "dropped samples of another policy version");
+        }
+        if chunk.rollout_end {
+            self.done.insert(actor);
+        }
+        dropped
+    }
+
+    fn drop_actor(&mut self, actor: &str) -> u64 {
+        let mut n = 0;
+        for ((a, _), buf) in self.streams.iter_mut() {
+            if a == actor {
+                n += buf.steps.len() as u64;
+                buf.steps.clear();
+                // The stream no longer continues: SS(k) starts afresh.
+                buf.carry = Carry::default();
+            }
+        }
+        self.done.remove(actor);
+        n
+    }
+
+    fn rollout(&mut self) -> Result<(Rollout, u64)> {
+        let mut rollout = Rollout::new(self.spec.clone());
+        let (gamma, lambda) = (self.config.ppo.gamma, self.config.ppo.gae_lambda);
+        let mut samples = 0;
+        for buf in self.streams.values_mut() {
+            if buf.steps.is_empty() {
+                continue;
+            }
+            samples += buf.steps.len() as u64;
+            rollout.add_stream(&buf.steps, buf.last_value, &mut buf.carry, gamma, lambda)?;
+            buf.steps.clear();
+        }
+        self.done.clear();
+        Ok((rollout, samples))
+    }
+
+    fn save(&self, adam: &Adam, p: &Progress) -> Result<()> {
+        let state = State {
+            version: p.version,
+            steps: p.steps,
+            updates: p.updates,
+            episodes: p.episodes,
+            config: self.config_toml.to_string(),
+        };
+        checkpoint::save(self.run_dir, &self.policy, adam, &state)
+    }
+}
+
+/// Where a run's files go by default: `runs/<run>`.
+pub fn default_run_dir(run: &RunId) -> PathBuf {
+    PathBuf::from("runs").join(run.as_str())
+}

@@ -1,0 +1,122 @@
+//! `segdoom train` end to end: real actor processes stepping Gymnasium's
+//! CartPole, real zenoh on loopback, the learner's PPO; then checkpoints,
+//! resume and config errors. Metrics are read back as other tools would:
+//! the CSV, and TensorBoard's own reader on the event files.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn segdoom(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_segdoom")).args(args).env_clear().current_dir(cwd).output().expect("run segdoom")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// `(column -> values)` of a metrics.csv.
+fn metrics(run_dir: &Path) -> std::collections::HashMap<String, Vec<Option<f64>>> {
+    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).expect("metrics.csv");
+    let mut lines = csv.lines();
+    let header: Vec<String> = lines.next().expect("header").split(',').map(String::from).collect();
+    let mut cols: std::collections::HashMap<String, Vec<Option<f64>>> =
+        header.iter().map(|h| (h.clone(), Vec::new())).collect();
+    for line in lines {
+        for (h, v) in header.iter().zip(line.split(',')) {
+            cols.get_mut(h).unwrap().push(v.parse().ok());
+        }
+    }
+    cols
+}
+
+fn python(code: &str, args: &[&str]) -> String {
+    let out = Command::new(env!("SEGDOOM_PYTHON_EXE")).arg("-c").arg(code).args(args).output().expect("python");
+    assert!(out.status.success(), "{}", text(&out));
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
+}
+
+#[test]
+fn cartpole_reaches_475_within_200k_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("cp");
+    let out = segdoom(&["train", "--preset", "cartpole", "--run-dir", run_dir.to_str().unwrap()], dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let m = metrics(&run_dir);
+    let steps: Vec<f64> = m["time/total_timesteps"].iter().map(|v| v.unwrap()).collect();
+    let reward = &m["rollout/ep_rew_mean"];
+    let first = steps.iter().zip(reward).find(|(_, r)| r.is_some_and(|r| r >= 475.0)).map(|(s, _)| *s);
+    assert!(
+        first.is_some_and(|s| s <= 200_000.0),
+        "mean return over 100 episodes never reached 475: last {:?}",
+        reward.last()
+    );
+    assert!(steps.windows(2).all(|w| w[0] < w[1]));
+    // Sync mode: nothing stale, every sample used.
+    assert!(m["train/dropped_samples"].iter().all(|d| *d == Some(0.0)));
+    // TensorBoard's reader sees the same curve.
+    let tb = python(
+        "import sys\nfrom tensorboard.backend.event_processing.event_accumulator import EventAccumulator as E\n\
+         a = E(sys.argv[1]); a.Reload(); s = a.Scalars('rollout/ep_rew_mean'); print(len(s), s[-1].step, s[-1].value)",
+        &[run_dir.join("tb").to_str().unwrap()],
+    );
+    let last_reward = reward.iter().rev().find_map(|r| *r).unwrap();
+    let parts: Vec<f64> = tb.split(' ').map(|p| p.parse().unwrap()).collect();
+    assert_eq!(parts[1], *steps.last().unwrap(), "{tb}");
+    assert!((parts[2] - last_reward).abs() < 1e-3, "{tb} vs {last_reward}");
+    // The checkpoint's weights load into PyTorch under SB3's names.
+    let keys = python(
+        "import sys\nfrom safetensors.torch import load_file\nprint(' '.join(sorted(load_file(sys.argv[1]))))",
+        &[run_dir.join("checkpoint/policy.safetensors").to_str().unwrap()],
+    );
+    assert!(keys.contains("action_net.weight") && keys.contains("mlp_extractor.value_net.2.bias"), "{keys}");
+}
+
+#[test]
+fn resume_continues_and_bad_configs_stop_at_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("r");
+    let rd = run_dir.to_str().unwrap();
+    let out = segdoom(&["train", "--preset", "cartpole", "--run-dir", rd, "--total-steps", "2048"], dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("checkpoint/state.json")).unwrap()).unwrap();
+    assert_eq!((state["steps"].as_u64(), state["version"].as_u64()), (Some(2048), Some(9)));
+    let out = segdoom(&["train", "--preset", "cartpole", "--run-dir", rd, "--total-steps", "4096"], dir.path());
+    assert!(!out.status.success() && text(&out).contains("--resume"), "{}", text(&out));
+    let out =
+        segdoom(&["train", "--preset", "cartpole", "--run-dir", rd, "--total-steps", "4096", "--resume"], dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run_dir.join("checkpoint/state.json")).unwrap()).unwrap();
+    assert_eq!((state["steps"].as_u64(), state["version"].as_u64()), (Some(4096), Some(17)), "{state}");
+    let steps: Vec<f64> = metrics(&run_dir)["time/total_timesteps"].iter().map(|v| v.unwrap()).collect();
+    assert_eq!(steps.len(), 16);
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "the resumed run counts on: {steps:?}");
+    let out = segdoom(&["train", "--run-dir", dir.path().join("none").to_str().unwrap(), "--resume"], dir.path());
+    assert!(!out.status.success() && text(&out).contains("no checkpoint"), "{}", text(&out));
+
+    let maps = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom");
+    let wad = maps.join("bots_deathmatch_map1.wad");
+    for (body, names) in [
+        ("[learner.ppo]\nn_steps = 8\nbatch_size = 64", "batch_size"),
+        ("actorz = 2", "actorz"),
+        ("[actor.env]\nkind = \"doom\"\nrepresentation = \"ss_stack\"\nstack = 0", "stack"),
+        ("[actor.env]\nkind = \"doom\"\n[actor.env.game]\nwad = \"/nonexistent/map.wad\"", "/nonexistent/map.wad"),
+        (
+            &format!("[actor.env]\nkind = \"doom\"\n[actor.env.game]\nwad = \"{}\"\nframe_skip = 0", wad.display()),
+            "frame_skip",
+        ),
+    ] {
+        let cfg = dir.path().join("bad.toml");
+        std::fs::write(&cfg, body).unwrap();
+        let out = segdoom(
+            &["train", "--config", cfg.to_str().unwrap(), "--run-dir", dir.path().join("b").to_str().unwrap()],
+            dir.path(),
+        );
+        assert!(!out.status.success(), "{body}");
+        assert!(text(&out).contains(names), "{body}: {}", text(&out));
+        assert!(!dir.path().join("b/checkpoint").exists(), "nothing starts on a bad config");
+    }
+}
