@@ -68,6 +68,11 @@ pub enum Acting {
         version: u64,
         /// Argmax instead of sampling.
         deterministic: bool,
+        /// One generator per environment, so what an env samples does not
+        /// depend on which others shared its batch (runs repeat).
+        seed: u64,
+        /// The generators, by env index.
+        rngs: Vec<SplitMix64>,
     },
     /// Random actions.
     Random {
@@ -78,19 +83,6 @@ pub enum Acting {
     },
 }
 
-fn parse_device(name: &str) -> Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => Ok(Device::Cuda(0)),
-        "auto" => Ok(Device::cuda_if_available()),
-        other => other
-            .strip_prefix("cuda:")
-            .and_then(|n| n.parse().ok())
-            .map(Device::Cuda)
-            .ok_or_else(|| Error::Config(format!("device {other:?}: use cpu, cuda, cuda:N or auto"))),
-    }
-}
-
 impl Acting {
     /// The policy of `kind` for `spec`; the network starts from the seeded
     /// initialisation, version 0.
@@ -98,12 +90,9 @@ impl Acting {
         Ok(match kind {
             PolicyKind::Random => Self::Random { rng: SplitMix64(seed), num_actions: spec.num_actions as usize },
             PolicyKind::Network => {
-                let device = parse_device(device)?;
-                if device != Device::Cpu && !tch::Cuda::is_available() {
-                    return Err(Error::Config("device cuda: no CUDA device is available here; use cpu".into()));
-                }
+                let device = segdoom_policy::parse_device(device).map_err(policy_err)?;
                 let policy = Policy::new(spec.clone(), device, seed).map_err(policy_err)?;
-                Self::Network { policy: Box::new(policy), version: 0, deterministic }
+                Self::Network { policy: Box::new(policy), version: 0, deterministic, seed, rngs: Vec::new() }
             }
         })
     }
@@ -136,8 +125,12 @@ impl Acting {
         Ok(t)
     }
 
-    /// Chooses one action per observation, in one batch.
-    pub fn act(&mut self, obs: &[&EnvObs]) -> Result<Vec<Choice>> {
+    /// Chooses one action per observation, in one batch; `envs[i]` is the
+    /// environment of `obs[i]`.
+    pub fn act(&mut self, envs: &[usize], obs: &[&EnvObs]) -> Result<Vec<Choice>> {
+        if envs.len() != obs.len() {
+            return Err(Error::Config(format!("{} env indices for {} observations", envs.len(), obs.len())));
+        }
         match self {
             Self::Random { rng, num_actions } => {
                 let log_prob = -(*num_actions as f32).ln();
@@ -146,19 +139,24 @@ impl Acting {
                     .map(|_| Choice { action: (rng.next_u64() % *num_actions as u64) as usize, log_prob, value: 0.0 })
                     .collect())
             }
-            Self::Network { policy, deterministic, .. } => {
+            Self::Network { policy, deterministic, seed, rngs, .. } => {
                 let x = Self::batch(policy, obs)?;
-                let (actions, log_probs, values) = policy.act(&x, *deterministic);
-                let to_vec = |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu));
-                let actions = Vec::<i64>::try_from(actions.to_device(Device::Cpu)).map_err(tch_err)?;
-                let log_probs = to_vec(log_probs).map_err(tch_err)?;
-                let values = to_vec(values).map_err(tch_err)?;
-                Ok(actions
-                    .iter()
-                    .zip(log_probs)
-                    .zip(values)
-                    .map(|((&a, log_prob), value)| Choice { action: a as usize, log_prob, value })
-                    .collect())
+                let out = tch::no_grad(|| policy.forward_t(&x, false));
+                let cpu =
+                    |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1));
+                let log_p = cpu(out.logits.log_softmax(-1, Kind::Float)).map_err(tch_err)?;
+                let values = cpu(out.values).map_err(tch_err)?;
+                let n = policy.spec().num_actions as usize;
+                let mut choices = Vec::with_capacity(obs.len());
+                for (row, (&env, value)) in log_p.chunks_exact(n).zip(envs.iter().zip(values)) {
+                    while rngs.len() <= env {
+                        let i = rngs.len() as u64;
+                        rngs.push(SplitMix64(seed.wrapping_add(0x9e37_79b9_7f4a_7c15u64.wrapping_mul(i + 1))));
+                    }
+                    let action = if *deterministic { argmax(row) } else { sample(row, &mut rngs[env]) };
+                    choices.push(Choice { action, log_prob: row[action], value });
+                }
+                Ok(choices)
             }
         }
     }
@@ -204,6 +202,24 @@ impl Acting {
         *version = w.version;
         Ok(w.version)
     }
+}
+
+fn argmax(row: &[f32]) -> usize {
+    row.iter().enumerate().fold(0, |best, (i, &v)| if v > row[best] { i } else { best })
+}
+
+/// Inverse-CDF sampling from log-probabilities.
+fn sample(log_p: &[f32], rng: &mut SplitMix64) -> usize {
+    let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+    let mut acc = 0.0;
+    for (i, &lp) in log_p.iter().enumerate() {
+        acc += f64::from(lp).exp();
+        if u < acc {
+            return i;
+        }
+    }
+    // Rounding left the sum a hair under 1: the last action with mass.
+    log_p.iter().rposition(|&lp| lp > f32::NEG_INFINITY).unwrap_or(0)
 }
 
 fn policy_err(e: segdoom_policy::Error) -> Error {
@@ -261,15 +277,25 @@ mod tests {
         let mut acting = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
         let obs: Vec<EnvObs> = (0..3).map(|i| EnvObs { input: vec![i as u8; 36 * 40], ..EnvObs::default() }).collect();
         let refs: Vec<&EnvObs> = obs.iter().collect();
-        let choices = acting.act(&refs).unwrap();
+        let choices = acting.act(&[0, 1, 2], &refs).unwrap();
         assert_eq!(choices.len(), 3);
         assert!(choices.iter().all(|c| c.action < 18 && c.log_prob < 0.0 && c.log_prob > -10.0));
         let bad = EnvObs { input: vec![0; 10], ..EnvObs::default() };
-        assert!(acting.act(&[&bad]).is_err(), "a wrong-sized observation is an error");
+        assert!(acting.act(&[0], &[&bad]).is_err(), "a wrong-sized observation is an error");
+        // An env samples the same actions whoever shares its batch.
+        let mut a = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
+        let mut b = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
+        let alone: Vec<usize> = (0..20).map(|_| a.act(&[1], &refs[1..2]).unwrap()[0].action).collect();
+        let shared: Vec<usize> = (0..20).map(|_| b.act(&[0, 1], &refs[..2]).unwrap()[1].action).collect();
+        assert_eq!(alone, shared);
+        // Sampling follows the probabilities: 0.1 / 0.9.
+        let mut rng = SplitMix64(5);
+        let ones = (0..10_000).filter(|_| sample(&[0.1f32.ln(), 0.9f32.ln()], &mut rng) == 1).count();
+        assert!((8800..9200).contains(&ones), "{ones}");
         let mut random = Acting::new(PolicyKind::Random, &spec, "cpu", 3, false).unwrap();
         let mut seen = [false; 18];
         for _ in 0..200 {
-            let c = random.act(&refs).unwrap();
+            let c = random.act(&[0, 1, 2], &refs).unwrap();
             for c in c {
                 seen[c.action] = true;
                 assert!((c.log_prob - (1.0f32 / 18.0).ln()).abs() < 1e-6);

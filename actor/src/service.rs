@@ -379,7 +379,7 @@ impl ActorLoop<'_> {
     fn act(&mut self, ready: &[usize]) -> Result<()> {
         let version = self.acting.version();
         let refs: Vec<&EnvObs> = ready.iter().map(|&i| &self.states[i].obs).collect();
-        let choices = self.acting.act(&refs)?;
+        let choices = self.acting.act(ready, &refs)?;
         for (&i, choice) in ready.iter().zip(choices) {
             self.envs.dispatch(i, choice.action)?;
             let obs = std::mem::take(&mut self.states[i].obs);
@@ -597,4 +597,70 @@ fn query_latest(
         }
     }
     Ok(best.map(|(_, b)| b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use segdoom_common::config::parse_toml;
+    use std::path::Path;
+
+    #[test]
+    fn the_example_config_is_valid() {
+        let text = include_str!("../../deploy/actor-map1.toml");
+        // Parsed only: its map paths are relative to the repository root.
+        let c: ActorConfig = toml::from_str(text).unwrap();
+        let EnvConfig::Doom(d) = &c.env else { panic!("doom") };
+        // Its comments say these are the defaults.
+        assert_eq!(
+            ActorConfig { run: "default".into(), env: EnvConfig::default(), ..c.clone() },
+            ActorConfig::default()
+        );
+        assert_eq!(
+            crate::game::GameConfig { wad: None, bots_cfg: None, ..d.game.clone() },
+            crate::game::GameConfig::default()
+        );
+    }
+
+    #[test]
+    fn configs_parse_strictly_with_thesis_defaults() {
+        let p = Path::new("actor.toml");
+        let doom = parse_toml::<ActorConfig>(
+            p,
+            r#"
+            run = "map1"
+            envs = 2
+            [env]
+            kind = "doom"
+            representation = "ss_stack"
+            [env.game]
+            map = "MAP01"
+            [env.reward]
+            thesis_compat = true
+            "#,
+        )
+        .unwrap();
+        let EnvConfig::Doom(d) = &doom.env else { panic!("doom") };
+        assert_eq!(
+            (d.representation, d.stack, d.game.frame_skip, d.game.bots),
+            (segdoom_policy::Representation::SsStack, 4, 4, 8)
+        );
+        assert!(d.reward.thesis_compat);
+        let gym = parse_toml::<ActorConfig>(p, "[env]\nkind = \"gym\"\nid = \"CartPole-v1\"").unwrap();
+        assert!(matches!(gym.env, EnvConfig::Gym(ref g) if g.id == "CartPole-v1"));
+        assert_eq!(ActorConfig::default().env, EnvConfig::Doom(crate::env::DoomEnvConfig::default()));
+        for (bad, names) in [
+            ("[env]\nkind = \"gym\"\nid = \"CartPole-v1\"\nobs_kye = \"x\"", "obs_kye"),
+            ("[env]\nkind = \"doom\"\nrepresentaton = \"ss\"", "representaton"),
+            ("[env]\nkind = \"quake\"", "quake"),
+            ("envs = 0", "envs"),
+            ("run = \"a/b\"", "a/b"),
+            ("[env]\nkind = \"doom\"\nrepresentation = \"vector\"", "image observations"),
+            ("[env]\nkind = \"doom\"\n[env.game]\nframe_skip = 0", "frame_skip"),
+            ("[env.game]\nmap = \"MAP02\"", "missing field `kind`"),
+        ] {
+            let err = parse_toml::<ActorConfig>(p, bad).expect_err(bad).to_string();
+            assert!(err.contains(names), "{bad:?}: {err}");
+        }
+    }
 }

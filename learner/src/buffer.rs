@@ -241,3 +241,59 @@ impl Rollout {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
+    use tch::Kind;
+
+    /// A 33x33 mask filled with class `id`, as a wire frame.
+    fn mask(id: u8) -> EncodedFrame {
+        encode_mask(MaskCodec::Segv1, &[id; 33 * 33], MaskShape::new(33, 33), 13).unwrap()
+    }
+
+    fn step(id: u8, episode_start: bool) -> Step {
+        Step { frames: vec![mask(id)], episode_start, ..Step::default() }
+    }
+
+    /// The class ids of sample i's channels.
+    fn stack_ids(r: &Rollout, i: usize) -> Vec<u8> {
+        let obs = r.minibatch(&[i], Device::Cpu).unwrap().obs;
+        // Channels hold id * 20 / 255; every pixel of a channel is the same.
+        let firsts: Vec<f32> = Vec::try_from(obs.get(0).select(1, 0).select(1, 0).to_kind(Kind::Float)).unwrap();
+        firsts.iter().map(|v| (v * 255.0 / 20.0).round() as u8).collect()
+    }
+
+    #[test]
+    fn ss_stacks_are_rebuilt_within_episodes_and_across_rollouts() {
+        let spec = NetworkSpec::thesis(Representation::SsStack, 3).with_frame(33, 33);
+        let mut carry = Carry::default();
+        // Masks 1..=5; a new episode starts at mask 4.
+        let steps = [step(1, true), step(2, false), step(3, false), step(4, true), step(5, false)];
+        let mut r = Rollout::new(spec.clone());
+        r.add_stream(&steps, 0.0, &mut carry, 0.99, 0.95).unwrap();
+        let stacks: Vec<Vec<u8>> = (0..5).map(|i| stack_ids(&r, i)).collect();
+        assert_eq!(stacks, [vec![1, 1, 1], vec![1, 1, 2], vec![1, 2, 3], vec![4, 4, 4], vec![4, 4, 5]]);
+        assert_eq!(r.frames.len(), 5, "each frame once, not k times");
+        // The next rollout continues the episode: its first stack reaches back.
+        let mut next = Rollout::new(spec.clone());
+        next.add_stream(&[step(6, false), step(7, false)], 0.0, &mut carry, 0.99, 0.95).unwrap();
+        assert_eq!(stack_ids(&next, 0), [4, 5, 6]);
+        assert_eq!(stack_ids(&next, 1), [5, 6, 7]);
+        // A stream of the wrong shape is an error, not a panic.
+        let bad = Step { frames: vec![mask(1), mask(2)], ..Step::default() };
+        assert!(Rollout::new(spec).add_stream(&[bad], 0.0, &mut Carry::default(), 0.99, 0.95).is_err());
+    }
+
+    #[test]
+    fn memory_counts_encoded_bytes_against_raw_and_float32() {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(33, 33);
+        let mut r = Rollout::new(spec);
+        let steps: Vec<Step> = (0..10).map(|i| step(i % 13, i == 0)).collect();
+        r.add_stream(&steps, 0.0, &mut Carry::default(), 0.99, 0.95).unwrap();
+        let m = r.memory();
+        assert_eq!((m.samples, m.raw_uint8_bytes, m.sb3_float32_bytes), (10, 10 * 33 * 33, 4 * 10 * 33 * 33));
+        assert!(m.bytes < m.raw_uint8_bytes / 5, "{m:?}");
+    }
+}

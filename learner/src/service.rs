@@ -20,7 +20,6 @@ use segdoom_common::shutdown::Shutdown;
 use segdoom_policy::{NetworkSpec, Policy, SplitMix64};
 use segdoom_proto::v1::{EpisodeSummary, PolicyWeights, RolloutChunk, Step};
 use serde::{Deserialize, Serialize};
-use tch::Device;
 use zenoh::Wait;
 
 use crate::adam::Adam;
@@ -76,19 +75,6 @@ pub struct Progress {
 
 fn bus_err(e: impl std::fmt::Display) -> Error {
     Error::Bus(e.to_string())
-}
-
-fn device(name: &str) -> Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => Ok(Device::Cuda(0)),
-        "auto" => Ok(Device::cuda_if_available()),
-        other => other
-            .strip_prefix("cuda:")
-            .and_then(|n| n.parse().ok())
-            .map(Device::Cuda)
-            .ok_or_else(|| Error::Config(format!("device {other:?}: use cpu, cuda, cuda:N or auto"))),
-    }
 }
 
 /// One actor environment's data of the running rollout.
@@ -173,7 +159,7 @@ pub fn run(
     on_update: &mut dyn FnMut(&Progress),
 ) -> Result<Progress> {
     let Job { config, config_toml, spec, run, run_dir, resume } = job;
-    let dev = device(&config.device)?;
+    let dev = segdoom_policy::parse_device(&config.device).map_err(|e| Error::Config(e.to_string()))?;
     let (policy, mut adam, state) = if resume {
         let (p, a, s) = checkpoint::load(run_dir, dev)?;
         if p.spec() != spec {

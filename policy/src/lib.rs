@@ -53,5 +53,30 @@ pub enum Error {
     },
 }
 
+/// A device by name: `cpu`, `cuda` (the first GPU), `cuda:N`, or `auto`
+/// (the first GPU if there is one, else the CPU). A GPU that is not there
+/// is an error here, not a crash later.
+pub fn parse_device(name: &str) -> Result<tch::Device> {
+    let device = match name {
+        "cpu" => tch::Device::Cpu,
+        "cuda" => tch::Device::Cuda(0),
+        "auto" => tch::Device::cuda_if_available(),
+        other => other
+            .strip_prefix("cuda:")
+            .and_then(|n| n.parse().ok())
+            .map(tch::Device::Cuda)
+            .ok_or_else(|| Error::Spec(format!("device {other:?}: use cpu, cuda, cuda:N or auto")))?,
+    };
+    if let tch::Device::Cuda(i) = device
+        && i >= tch::Cuda::device_count().max(0) as usize
+    {
+        return Err(Error::Spec(format!(
+            "device {name}: this machine has {} CUDA devices; use cpu",
+            tch::Cuda::device_count()
+        )));
+    }
+    Ok(device)
+}
+
 /// Result alias for this crate.
 pub type Result<T, E = Error> = std::result::Result<T, E>;

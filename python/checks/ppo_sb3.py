@@ -7,6 +7,9 @@ RolloutBuffer with segdoom's rollout (observations already preprocessed),
 lets SB3 compute GAE and run PPO.train(), and saves the updated weights and
 SB3's advantages and returns for the Rust side to compare.
 
+With "time": true (segdoom bench learner) it also takes "batch_size" and
+"threads", and prints {"train_seconds": ...} for PPO.train() alone.
+
 usage: ppo_sb3.py CASE.json
   {"weights", "rollout", "output", "n_envs", "n_steps", "hyper": {...}}
   rollout.safetensors: obs [n_steps, n_envs, ...], actions, rewards,
@@ -16,6 +19,7 @@ usage: ppo_sb3.py CASE.json
 import json
 import os
 import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -73,7 +77,10 @@ def main():
         policy = "CnnPolicy"
         kwargs.update(features_extractor_class=ThesisExtractor, features_extractor_kwargs=dict(spec=spec),
                       normalize_images=False)
-    model = PPO(policy, env, n_steps=n_steps, batch_size=n_steps * n_envs, n_epochs=h["n_epochs"],
+    if "threads" in case:
+        torch.set_num_threads(case["threads"])
+    batch_size = case.get("batch_size", n_steps * n_envs)
+    model = PPO(policy, env, n_steps=n_steps, batch_size=batch_size, n_epochs=h["n_epochs"],
                 learning_rate=h["learning_rate"], gamma=h["gamma"], gae_lambda=h["gae_lambda"],
                 clip_range=h["clip_range"], clip_range_vf=h.get("clip_range_vf"), ent_coef=h["ent_coef"],
                 vf_coef=h["vf_coef"], max_grad_norm=h["max_grad_norm"], policy_kwargs=kwargs, device="cpu", seed=0)
@@ -91,7 +98,11 @@ def main():
     buf.compute_returns_and_advantage(last_values=r["last_values"].clone(), dones=r["dones"].numpy())
     advantages, returns = buf.advantages.copy(), buf.returns.copy()
     model.set_logger(configure(None, []))
+    started = time.perf_counter()
     model.train()
+    if case.get("time"):
+        print(json.dumps({"train_seconds": time.perf_counter() - started}))
+        return
     state = {k: v.detach().clone().contiguous() for k, v in model.policy.state_dict().items()
              if k in ours}
     state["sb3.advantages"] = torch.from_numpy(advantages)

@@ -25,24 +25,15 @@ use zenoh::Wait;
 const RAW_LOOP: &str = include_str!("../../python/bench/raw_loop.py");
 
 /// Where the thesis maps live beside a checkout.
-const THESIS_MAP1: &str = "../shared/maps/segdoom/bots_deathmatch_map1.wad";
+pub const THESIS_MAP1: &str = "../shared/maps/segdoom/bots_deathmatch_map1.wad";
 
 /// `segdoom bench actor` arguments.
 #[derive(Debug, clap::Args)]
 pub struct ActorBenchArgs {
-    /// WAD to play [default: the thesis Map 1 at ../shared/maps/segdoom if it is
-    /// there, else vizdoom's bundled multi_deathmatch.wad].
-    #[arg(long)]
-    wad: Option<PathBuf>,
-    /// Map inside the WAD.
-    #[arg(long, default_value = "MAP01")]
-    map: String,
-    /// ZCajun bots file [default: bots.cfg beside the WAD, if there is one].
-    #[arg(long)]
-    bots_cfg: Option<PathBuf>,
-    /// Bots in the deathmatch.
-    #[arg(long, default_value_t = 8)]
-    bots: u32,
+    /// The game [default WAD: the thesis Map 1 at ../shared/maps/segdoom if it
+    /// is there, else vizdoom's bundled multi_deathmatch.wad].
+    #[command(flatten)]
+    game: crate::game_args::GameArgs,
     /// Agent steps per environment in each measurement.
     #[arg(long, default_value_t = 1000)]
     steps: u64,
@@ -76,23 +67,16 @@ fn median(v: &[f64]) -> f64 {
 }
 
 fn game(args: &ActorBenchArgs) -> anyhow::Result<GameConfig> {
-    let wad = match &args.wad {
-        Some(w) => Some(w.clone()),
-        None => {
-            let thesis = PathBuf::from(THESIS_MAP1);
-            if thesis.is_file() {
-                Some(thesis)
-            } else {
-                tracing::warn!("{THESIS_MAP1} not found: benchmarking vizdoom's bundled map (pass --wad)");
-                None
-            }
+    let thesis = PathBuf::from(THESIS_MAP1);
+    let fallback = if thesis.is_file() {
+        Some(thesis)
+    } else {
+        if args.game.wad.is_none() {
+            tracing::warn!("{THESIS_MAP1} not found: benchmarking vizdoom's bundled map (pass --wad)");
         }
+        None
     };
-    let bots_cfg = args.bots_cfg.clone().or_else(|| {
-        let beside = wad.as_ref()?.parent()?.join("bots.cfg");
-        beside.is_file().then_some(beside)
-    });
-    let config = GameConfig { wad, map: args.map.clone(), bots_cfg, bots: args.bots, ..GameConfig::default() };
+    let config = args.game.config(fallback);
     config.validate()?;
     Ok(config)
 }

@@ -20,19 +20,9 @@ pub struct RecordArgs {
     /// Agent steps to record.
     #[arg(long, default_value_t = 2000)]
     frames: usize,
-    /// WAD to play; default: vizdoom's bundled multi_deathmatch.wad. The
-    /// thesis Map 1 is ../shared/maps/segdoom/bots_deathmatch_map1.wad.
-    #[arg(long)]
-    wad: Option<PathBuf>,
-    /// Map inside the WAD.
-    #[arg(long, default_value = "MAP01")]
-    map: String,
-    /// ZCajun bots file; default: bots.cfg beside the WAD if there is one.
-    #[arg(long)]
-    bots_cfg: Option<PathBuf>,
-    /// Bots in the deathmatch.
-    #[arg(long, default_value_t = 8)]
-    bots: u32,
+    /// The game [default WAD: vizdoom's bundled multi_deathmatch.wad].
+    #[command(flatten)]
+    game: crate::game_args::GameArgs,
     /// Seed of the recording agent and the engine.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -56,18 +46,7 @@ pub fn record(args: RecordArgs) -> anyhow::Result<()> {
     if args.out.extension().is_none_or(|e| e != "npz") {
         bail!("--out {} must end in .npz", args.out.display());
     }
-    let bots_cfg = args.bots_cfg.or_else(|| {
-        let beside = args.wad.as_ref()?.parent()?.join("bots.cfg");
-        beside.is_file().then_some(beside)
-    });
-    let config = GameConfig {
-        wad: args.wad,
-        map: args.map,
-        bots_cfg,
-        bots: args.bots,
-        seed: Some(args.seed as u32),
-        ..GameConfig::default()
-    };
+    let config = GameConfig { seed: Some(args.seed as u32), ..args.game.config(None) };
     let pb = bar(args.frames as u64, "recording");
     let rec =
         segdoom_actor::record::record_npz(config, args.frames, args.seed, &args.out, |i| pb.set_position(i as u64))

@@ -8,7 +8,9 @@ use clap::{Parser, Subcommand};
 
 mod actor_cmd;
 mod bench_cmd;
+mod bench_learner;
 mod codec_cmd;
+mod game_args;
 mod train_cmd;
 
 /// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
@@ -52,6 +54,10 @@ enum BenchCommand {
     /// representation) beside the raw vizdoom Python loop, and bytes on the
     /// wire per agent step.
     Actor(bench_cmd::ActorBenchArgs),
+    /// The compressed rollout buffer's memory on real Map 1 play against raw
+    /// uint8 and SB3's float32 buffer, and PPO update samples/s against SB3's
+    /// PPO.train() on the same samples.
+    Learner(bench_learner::LearnerBenchArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -76,6 +82,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Actor(args) => actor_cmd::actor(args),
         Command::Train(args) => train_cmd::train(args),
         Command::Bench(BenchCommand::Actor(args)) => bench_cmd::actor(args),
+        Command::Bench(BenchCommand::Learner(args)) => bench_learner::learner(args),
     }
 }
 

@@ -92,6 +92,9 @@ pub struct TrainArgs {
     /// A built-in preset instead of --config: cartpole.
     #[arg(long)]
     preset: Option<String>,
+    /// The run id [default: the config's].
+    #[arg(long)]
+    run: Option<String>,
     /// Where checkpoints, metrics and logs go [default: runs/<run>].
     #[arg(long, value_name = "DIR")]
     run_dir: Option<PathBuf>,
@@ -122,6 +125,9 @@ fn load(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String)> {
         }
     };
     let mut config: TrainConfig = parse_toml(&name, &text)?;
+    if let Some(run) = &args.run {
+        config.run.clone_from(run);
+    }
     if let Some(n) = args.actors {
         config.actors = n;
     }

@@ -78,15 +78,23 @@ fn resume_continues_and_bad_configs_stop_at_start() {
     let dir = tempfile::tempdir().unwrap();
     let run_dir = dir.path().join("r");
     let rd = run_dir.to_str().unwrap();
-    let out = segdoom(&["train", "--preset", "cartpole", "--run-dir", rd, "--total-steps", "2048"], dir.path());
+    let out = segdoom(
+        &["train", "--preset", "cartpole", "--run", "resume", "--run-dir", rd, "--total-steps", "2048"],
+        dir.path(),
+    );
     assert!(out.status.success(), "{}", text(&out));
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run_dir.join("checkpoint/state.json")).unwrap()).unwrap();
     assert_eq!((state["steps"].as_u64(), state["version"].as_u64()), (Some(2048), Some(9)));
-    let out = segdoom(&["train", "--preset", "cartpole", "--run-dir", rd, "--total-steps", "4096"], dir.path());
+    let out = segdoom(
+        &["train", "--preset", "cartpole", "--run", "resume", "--run-dir", rd, "--total-steps", "4096"],
+        dir.path(),
+    );
     assert!(!out.status.success() && text(&out).contains("--resume"), "{}", text(&out));
-    let out =
-        segdoom(&["train", "--preset", "cartpole", "--run-dir", rd, "--total-steps", "4096", "--resume"], dir.path());
+    let out = segdoom(
+        &["train", "--preset", "cartpole", "--run", "resume", "--run-dir", rd, "--total-steps", "4096", "--resume"],
+        dir.path(),
+    );
     assert!(out.status.success(), "{}", text(&out));
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run_dir.join("checkpoint/state.json")).unwrap()).unwrap();

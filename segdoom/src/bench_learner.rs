@@ -1,0 +1,266 @@
+//! `segdoom bench learner`: the compressed rollout buffer's memory on real
+//! Map 1 play against raw uint8 and SB3's float32 buffer, and PPO update
+//! throughput against SB3's `PPO.train()` with the same network, batch,
+//! epochs and thread count, measured in the same run on the same samples.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+
+use segdoom_actor::acting::PolicyKind;
+use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
+use segdoom_actor::service::ActorConfig;
+use segdoom_common::bus::BusArgs;
+use segdoom_common::keys::{self, RunId};
+use segdoom_common::shutdown::Shutdown;
+use segdoom_learner::adam::Adam;
+use segdoom_learner::buffer::{Carry, Memory, Rollout};
+use segdoom_learner::ppo::PpoConfig;
+use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
+use segdoom_proto::v1::{RolloutChunk, Step};
+use serde::Serialize;
+use tch::{Device, Tensor};
+use zenoh::Wait;
+
+/// `segdoom bench learner` arguments.
+#[derive(Debug, clap::Args)]
+pub struct LearnerBenchArgs {
+    /// The game [default WAD: the thesis Map 1 at ../shared/maps/segdoom].
+    #[command(flatten)]
+    game: crate::game_args::GameArgs,
+    /// Environments of the memory rollout (thesis: 4).
+    #[arg(long, default_value_t = 4)]
+    envs: u32,
+    /// Steps per environment of the memory rollout (thesis: 4096, so 16,384 samples).
+    #[arg(long, default_value_t = 4096)]
+    rollout_steps: u64,
+    /// Samples of the throughput measurement (SB3 gets them as float32).
+    #[arg(long, default_value_t = 1024)]
+    samples: usize,
+    /// Minibatch size (thesis: 32).
+    #[arg(long, default_value_t = 32)]
+    batch: u32,
+    /// Epochs over the samples.
+    #[arg(long, default_value_t = 1)]
+    epochs: u32,
+    /// Print JSON instead of tables.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct ThroughputRow {
+    representation: &'static str,
+    samples: usize,
+    segdoom_samples_per_second: f64,
+    sb3_samples_per_second: f64,
+    ratio: f64,
+    decode_fraction: f64,
+}
+
+/// Plays `steps` per env with random actions and returns each env's steps.
+fn collect(
+    game: &segdoom_actor::game::GameConfig,
+    representation: Representation,
+    envs: u32,
+    steps: u64,
+) -> anyhow::Result<Vec<Vec<Step>>> {
+    let run = RunId::new("bench-learner")?;
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let open = |a: BusArgs| zenoh::open(a.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"));
+    let sink = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
+    let actor = open(BusArgs::loopback(vec![], vec![ep]))?;
+    let chunks: Arc<Mutex<Vec<RolloutChunk>>> = Arc::default();
+    let c = chunks.clone();
+    let _sub = sink
+        .declare_subscriber(keys::rollout_all(&run)?)
+        .callback(move |s| {
+            if let Ok(chunk) = segdoom_proto::decode::<RolloutChunk>(&s.payload().to_bytes()) {
+                c.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(chunk);
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    std::thread::sleep(Duration::from_millis(500));
+    let config = ActorConfig {
+        run: run.to_string(),
+        id: Some("bench".into()),
+        envs,
+        chunk_steps: 256,
+        policy: PolicyKind::Random,
+        weights_query_ms: 50,
+        stats_interval_s: 3600.0,
+        env: EnvConfig::Doom(DoomEnvConfig { representation, game: game.clone(), ..DoomEnvConfig::default() }),
+        ..ActorConfig::default()
+    };
+    let (_t, shutdown) = Shutdown::new();
+    let report = segdoom_actor::service::run(&config, &actor, Some(steps), &shutdown)?;
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while chunks.lock().unwrap_or_else(std::sync::PoisonError::into_inner).len() < report.chunks as usize {
+        if std::time::Instant::now() > deadline {
+            bail!("the rollout did not arrive within 30 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut by_env: BTreeMap<u32, Vec<Step>> = BTreeMap::new();
+    for chunk in chunks.lock().unwrap_or_else(std::sync::PoisonError::into_inner).drain(..) {
+        for e in chunk.envs {
+            by_env.entry(e.env_index).or_default().extend(e.steps);
+        }
+    }
+    Ok(by_env.into_values().collect())
+}
+
+fn rollout(spec: &NetworkSpec, streams: &[Vec<Step>], per_env: usize) -> anyhow::Result<Rollout> {
+    let mut r = Rollout::new(spec.clone());
+    for s in streams {
+        let n = per_env.min(s.len());
+        r.add_stream(&s[..n], 0.0, &mut Carry::default(), 0.99, 0.95)?;
+    }
+    Ok(r)
+}
+
+/// Our update on the first `samples` samples, then SB3's on the same ones.
+fn throughput(
+    name: &'static str,
+    spec: &NetworkSpec,
+    streams: &[Vec<Step>],
+    args: &LearnerBenchArgs,
+) -> anyhow::Result<ThroughputRow> {
+    let per_env = args.samples.div_ceil(streams.len().max(1));
+    let r = rollout(spec, streams, per_env)?;
+    let policy = Policy::new(spec.clone(), Device::Cpu, 0)?;
+    let dir = tempfile::tempdir()?;
+    let weights = dir.path().join("w.safetensors");
+    policy.save(&weights)?;
+    let n = r.len();
+    let config = PpoConfig { batch_size: args.batch, n_epochs: args.epochs, ..PpoConfig::default() };
+    let stats = segdoom_learner::update::update(
+        &policy,
+        &mut Adam::new(1e-3),
+        &r,
+        &config,
+        0,
+        &mut SplitMix64(1),
+        Device::Cpu,
+    )?;
+    let ours = (n * args.epochs as usize) as f64 / stats.seconds;
+
+    // SB3 gets the same samples as [n_steps, 1 env, ...] float32, as its buffer holds them.
+    let all: Vec<usize> = (0..n).collect();
+    let mb = r.minibatch(&all, Device::Cpu)?;
+    let step1 = |t: &Tensor| t.unsqueeze(1);
+    let zeros = Tensor::zeros([n as i64, 1], (tch::Kind::Float, Device::Cpu));
+    let tensors = [
+        ("obs", step1(&mb.obs)),
+        ("actions", step1(&mb.actions.to_kind(tch::Kind::Float))),
+        ("rewards", zeros.shallow_clone()),
+        ("episode_starts", zeros.shallow_clone()),
+        ("values", step1(&mb.old_values)),
+        ("log_probs", step1(&mb.old_log_prob)),
+        ("last_values", Tensor::zeros([1], (tch::Kind::Float, Device::Cpu))),
+        ("dones", Tensor::zeros([1], (tch::Kind::Float, Device::Cpu))),
+    ];
+    let rollout_file = dir.path().join("r.safetensors");
+    let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (*k, t)).collect();
+    Tensor::write_safetensors(&refs, &rollout_file)?;
+    let case = serde_json::json!({
+        "weights": weights, "rollout": rollout_file, "output": dir.path().join("out.safetensors"),
+        "n_envs": 1, "n_steps": n, "batch_size": args.batch, "time": true, "threads": tch::get_num_threads(),
+        "hyper": {"n_epochs": args.epochs, "learning_rate": 1e-3, "gamma": 0.99, "gae_lambda": 0.95,
+                  "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5, "max_grad_norm": 0.5},
+    });
+    let case_file = dir.path().join("case.json");
+    std::fs::write(&case_file, case.to_string())?;
+    let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
+        .arg("-c")
+        .arg(SB3_CHECK)
+        .arg(&case_file)
+        .output()
+        .context("cannot run the venv's python for SB3")?;
+    if !out.status.success() {
+        bail!("SB3 failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("SB3 output")?;
+    let sb3_seconds = v["train_seconds"].as_f64().context("train_seconds")?;
+    let sb3 = (n * args.epochs as usize) as f64 / sb3_seconds;
+    Ok(ThroughputRow {
+        representation: name,
+        samples: n,
+        segdoom_samples_per_second: ours,
+        sb3_samples_per_second: sb3,
+        ratio: ours / sb3,
+        decode_fraction: stats.decode_seconds / stats.seconds,
+    })
+}
+
+/// SB3's side, the same script the update test uses.
+const SB3_CHECK: &str = concat!(
+    "import runpy, sys\nsys.argv = ['ppo_sb3.py', sys.argv[1]]\nsys.path.insert(0, ",
+    "'",
+    env!("CARGO_MANIFEST_DIR"),
+    "/../python/checks')\nrunpy.run_path(sys.path[0] + '/ppo_sb3.py', run_name='__main__')\n"
+);
+
+/// Runs the benchmark.
+pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
+    let thesis = PathBuf::from(crate::bench_cmd::THESIS_MAP1);
+    let game = args.game.config(thesis.is_file().then_some(thesis));
+    game.validate()?;
+    tracing::info!(envs = args.envs, steps = args.rollout_steps, "collecting an SS rollout of real play");
+    let ss_streams = collect(&game, Representation::Ss, args.envs, args.rollout_steps)?;
+    let ss = NetworkSpec::thesis(Representation::Ss, 1).with_frame(game.height, game.width);
+    let memory: Memory = rollout(&ss, &ss_streams, args.rollout_steps as usize)?.memory();
+    tracing::info!("PPO update throughput, SS");
+    let mut rows = vec![throughput("SS", &ss, &ss_streams, &args)?];
+    let per_env = (args.samples as u64).div_ceil(u64::from(args.envs));
+    tracing::info!(steps = per_env, "collecting an RGB+SS rollout");
+    let rgb_ss_streams = collect(&game, Representation::RgbSs, args.envs, per_env)?;
+    let rgb_ss = NetworkSpec::thesis(Representation::RgbSs, 1).with_frame(game.height, game.width);
+    tracing::info!("PPO update throughput, RGB+SS");
+    rows.push(throughput("RGB+SS", &rgb_ss, &rgb_ss_streams, &args)?);
+    let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
+    if args.json {
+        let doc = serde_json::json!({
+            "memory": {"samples": memory.samples, "bytes": memory.bytes, "raw_uint8_bytes": memory.raw_uint8_bytes,
+                       "sb3_float32_bytes": memory.sb3_float32_bytes},
+            "throughput": rows, "batch": args.batch, "epochs": args.epochs, "torch_threads": tch::get_num_threads(),
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+        return Ok(());
+    }
+    println!(
+        "rollout buffer, {} SS samples of real play ({} envs x {} steps, random policy)",
+        memory.samples, args.envs, args.rollout_steps
+    );
+    println!("  segdoom (segv1 frames + per-sample fields) {:>10.2} MiB", mib(memory.bytes));
+    println!("  raw uint8 observations                     {:>10.2} MiB", mib(memory.raw_uint8_bytes));
+    println!("  SB3 float32 observations                   {:>10.2} MiB", mib(memory.sb3_float32_bytes));
+    println!("  target: <= 16 MiB for 16,384 samples");
+    println!();
+    println!(
+        "PPO update throughput, thesis network, batch {}, {} epoch(s), {} torch threads (both)",
+        args.batch,
+        args.epochs,
+        tch::get_num_threads()
+    );
+    println!("{:<8} {:>8} {:>14} {:>12} {:>7} {:>10}", "", "samples", "segdoom/s", "SB3/s", "ratio", "decoding");
+    for r in &rows {
+        println!(
+            "{:<8} {:>8} {:>14.0} {:>12.0} {:>6.2}x {:>9.1}%",
+            r.representation,
+            r.samples,
+            r.segdoom_samples_per_second,
+            r.sb3_samples_per_second,
+            r.ratio,
+            100.0 * r.decode_fraction
+        );
+    }
+    println!("targets: >= 2x SB3; decoding <= 5 % of update time");
+    Ok(())
+}
