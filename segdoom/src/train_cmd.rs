@@ -17,7 +17,13 @@ use segdoom_learner::service::LearnerConfig;
 use serde::{Deserialize, Serialize};
 
 /// The presets in `configs/`, built in so `--preset` works anywhere.
-const PRESETS: [(&str, &str); 1] = [("cartpole", include_str!("../../configs/cartpole.toml"))];
+const PRESETS: [(&str, &str); 5] = [
+    ("cartpole", include_str!("../../configs/cartpole.toml")),
+    ("thesis-rgb", include_str!("../../configs/thesis-rgb.toml")),
+    ("thesis-ss", include_str!("../../configs/thesis-ss.toml")),
+    ("thesis-rgb-ss", include_str!("../../configs/thesis-rgb-ss.toml")),
+    ("thesis-ss4", include_str!("../../configs/thesis-ss4.toml")),
+];
 
 /// A training run: `segdoom train --config FILE.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -89,7 +95,8 @@ pub struct TrainArgs {
     /// The run's config (TOML; see configs/).
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     config: Option<PathBuf>,
-    /// A built-in preset instead of --config: cartpole.
+    /// A built-in preset instead of --config: cartpole, thesis-rgb, thesis-ss,
+    /// thesis-rgb-ss, thesis-ss4 (the thesis runs need ../shared/maps).
     #[arg(long)]
     preset: Option<String>,
     /// The run id [default: the config's].
@@ -284,4 +291,28 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
         "training stopped"
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every preset parses and validates (from the repository root, where
+    /// the thesis presets' map paths resolve), with the thesis values.
+    #[test]
+    fn presets_are_valid() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        std::env::set_current_dir(&root).unwrap();
+        for (name, text) in PRESETS {
+            let c: TrainConfig = parse_toml(Path::new(name), text).unwrap_or_else(|e| panic!("{name}: {e}"));
+            if let Some(repr) = name.strip_prefix("thesis-") {
+                let p = &c.learner.ppo;
+                assert_eq!((p.n_steps, c.actor.envs, p.n_epochs, p.total_steps), (4096, 4, 3, 4_000_000), "{name}");
+                assert_eq!(p.batch_size, if repr == "ss4" { 64 } else { 32 }, "{name}");
+                assert_eq!(p.learning_rate, if repr == "rgb" { 9e-4 } else { 1e-3 }, "{name}");
+                let segdoom_actor::env::EnvConfig::Doom(d) = &c.actor.env else { panic!("{name}: doom") };
+                assert!(d.reward.thesis_compat && d.game.bots == 8 && d.game.episode_timeout == 5250);
+            }
+        }
+    }
 }
