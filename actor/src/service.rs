@@ -56,6 +56,10 @@ pub struct ActorConfig {
     pub deterministic: bool,
     /// Inference device: `cpu`, `cuda`, `cuda:N` or `auto`.
     pub device: String,
+    /// libtorch's intra-op threads in this process [default: libtorch's, one
+    /// per core]. Set 1 when several processes share few cores: libtorch's
+    /// threads wait at every barrier for a peer another process holds.
+    pub torch_threads: Option<u32>,
     /// How long to wait at start for the latest weights, in milliseconds.
     pub weights_query_ms: u64,
     /// Attempts to restart a failed environment before the actor gives up.
@@ -79,6 +83,7 @@ impl Default for ActorConfig {
             policy: PolicyKind::Network,
             deterministic: false,
             device: "cpu".into(),
+            torch_threads: None,
             weights_query_ms: 2000,
             max_restarts: 3,
             stats_interval_s: 5.0,
@@ -240,6 +245,9 @@ pub fn run(
         .wait()
         .map_err(bus_err)?;
 
+    if let Some(n) = config.torch_threads {
+        tch::set_num_threads(n.max(1) as i32);
+    }
     tracing::info!(actor = %id, run = %run, envs = config.envs, "starting environments");
     let (envs, first) = VecEnv::start(&config.env, config.envs as usize, config.seed, config.max_restarts)?;
     let acting = Acting::new(config.policy, envs.spec(), &config.device, config.seed, config.deterministic)?;

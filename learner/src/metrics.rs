@@ -90,11 +90,10 @@ impl Metrics {
         ];
         let row: Vec<String> =
             values.iter().map(|v| if v.is_finite() { format!("{v}") } else { String::new() }).collect();
-        // Sync mode: every sample is on-policy.
-        writeln!(self.csv, "{},0", row.join(",")).map_err(|e| Error::Metrics(e.to_string()))?;
+        writeln!(self.csv, "{},{}", row.join(","), p.policy_lag).map_err(|e| Error::Metrics(e.to_string()))?;
         self.csv.flush().map_err(|e| Error::Metrics(e.to_string()))?;
         let mut scalars: Vec<(&str, f64)> = COLUMNS.iter().copied().zip(values).collect();
-        scalars.push(("train/policy_lag", 0.0));
+        scalars.push(("train/policy_lag", p.policy_lag));
         self.tb.scalars(p.steps as i64, &scalars).map_err(|e| Error::Metrics(e.to_string()))
     }
 }

@@ -1,5 +1,10 @@
 //! The learner process: rollouts in, PPO updates, weights out.
 //!
+//! Async mode: actors never wait; the learner updates as soon as it holds
+//! `n_steps` per live actor environment, samples carry their behaviour
+//! policy's version and log-prob (the PPO ratio uses that log-prob), and
+//! samples more than `max_policy_lag` versions old are dropped and counted.
+//!
 //! Sync mode (the thesis runs, SB3's loop spread over processes): actors
 //! collect `n_steps` per environment with the newest weights, mark their
 //! last chunk `rollout_end` and wait; once every live actor has delivered its
@@ -30,6 +35,17 @@ use crate::ppo::PpoConfig;
 use crate::update::{UpdateStats, update};
 use crate::{Error, Result};
 
+/// How actors and the learner take turns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Actors wait for each update: every sample is on-policy (thesis runs).
+    #[default]
+    Sync,
+    /// Actors keep collecting while the learner updates.
+    Async,
+}
+
 /// The learner's configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -44,11 +60,28 @@ pub struct LearnerConfig {
     pub checkpoint_every: u32,
     /// Actors to wait for before the first update.
     pub min_actors: u32,
+    /// `sync` (default) or `async`.
+    pub mode: Mode,
+    /// libtorch's intra-op threads for updates [default: one per core]. On a
+    /// machine the actors share, fewer threads avoid libtorch's threads
+    /// stalling on cores another process holds.
+    pub torch_threads: Option<u32>,
+    /// Async: samples from more than this many versions ago are dropped.
+    pub max_policy_lag: u64,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { ppo: PpoConfig::default(), seed: 0, device: "cpu".into(), checkpoint_every: 10, min_actors: 1 }
+        Self {
+            ppo: PpoConfig::default(),
+            seed: 0,
+            device: "cpu".into(),
+            checkpoint_every: 10,
+            min_actors: 1,
+            mode: Mode::Sync,
+            torch_threads: None,
+            max_policy_lag: 1,
+        }
     }
 }
 
@@ -67,6 +100,8 @@ pub struct Progress {
     pub episodes: u64,
     /// Samples dropped (stale versions, sequence gaps, malformed chunks).
     pub dropped_samples: u64,
+    /// Mean versions between the acting policy and the updated one, last update.
+    pub policy_lag: f64,
     /// The last update's buffer memory.
     pub memory: Memory,
     /// The last update's stats.
@@ -159,6 +194,9 @@ pub fn run(
     on_update: &mut dyn FnMut(&Progress),
 ) -> Result<Progress> {
     let Job { config, config_toml, spec, run, run_dir, resume } = job;
+    if let Some(n) = config.torch_threads {
+        tch::set_num_threads(n.max(1) as i32);
+    }
     let dev = segdoom_policy::parse_device(&config.device).map_err(|e| Error::Config(e.to_string()))?;
     let (policy, mut adam, state) = if resume {
         let (p, a, s) = checkpoint::load(run_dir, dev)?;
@@ -276,7 +314,12 @@ pub fn run(
         for a in gone {
             progress.dropped_samples += learner.drop_actor(&a);
         }
-        let ready = live.len() >= config.min_actors.max(1) as usize && live.iter().all(|a| learner.done.contains(a));
+        let enough = live.len() >= config.min_actors.max(1) as usize;
+        let ready = enough
+            && match config.mode {
+                Mode::Sync => live.iter().all(|a| learner.done.contains(a)),
+                Mode::Async => learner.async_ready(&live),
+            };
         if !ready {
             if last_wait_log.elapsed() > Duration::from_secs(30) {
                 last_wait_log = Instant::now();
@@ -284,7 +327,8 @@ pub fn run(
             }
             continue;
         }
-        let (rollout, samples) = learner.rollout()?;
+        let (rollout, samples, lag) = learner.rollout(progress.version)?;
+        progress.policy_lag = lag;
         let stats = update(&learner.policy, &mut adam, &rollout, &config.ppo, progress.steps, &mut learner.rng, dev)?;
         progress.steps += samples;
         progress.updates += 1;
@@ -350,8 +394,15 @@ impl Learner<'_> {
         for env in chunk.envs {
             let buf = self.streams.entry((actor.clone(), env.env_index)).or_default();
             for s in env.steps {
-                // Sync: only samples of the current policy are on-policy.
-                if s.policy_version == version {
+                // Sync: only samples of the current policy; async: those at
+                // most max_policy_lag versions old.
+                let fresh = match self.config.mode {
+                    Mode::Sync => s.policy_version == version,
+                    Mode::Async => {
+                        s.policy_version <= version && version - s.policy_version <= self.config.max_policy_lag
+                    }
+                };
+                if fresh {
                     buf.steps.push(s);
                 } else {
                     dropped += 1;
@@ -382,20 +433,34 @@ impl Learner<'_> {
         n
     }
 
-    fn rollout(&mut self) -> Result<(Rollout, u64)> {
+    /// Async: every live actor's environments together hold `n_steps` each.
+    fn async_ready(&self, live: &BTreeSet<String>) -> bool {
+        let (mut streams, mut samples) = (0u64, 0u64);
+        for ((actor, _), buf) in &self.streams {
+            if live.contains(actor) {
+                streams += 1;
+                samples += buf.steps.len() as u64;
+            }
+        }
+        streams > 0 && samples >= streams * u64::from(self.config.ppo.n_steps)
+    }
+
+    /// The rollout of everything held, its sample count and mean policy lag.
+    fn rollout(&mut self, version: u64) -> Result<(Rollout, u64, f64)> {
         let mut rollout = Rollout::new(self.spec.clone());
         let (gamma, lambda) = (self.config.ppo.gamma, self.config.ppo.gae_lambda);
-        let mut samples = 0;
+        let (mut samples, mut lag) = (0, 0u64);
         for buf in self.streams.values_mut() {
             if buf.steps.is_empty() {
                 continue;
             }
             samples += buf.steps.len() as u64;
+            lag += buf.steps.iter().map(|s| version.saturating_sub(s.policy_version)).sum::<u64>();
             rollout.add_stream(&buf.steps, buf.last_value, &mut buf.carry, gamma, lambda)?;
             buf.steps.clear();
         }
         self.done.clear();
-        Ok((rollout, samples))
+        Ok((rollout, samples, lag as f64 / samples.max(1) as f64))
     }
 
     fn save(&self, adam: &Adam, p: &Progress) -> Result<()> {
@@ -413,4 +478,69 @@ impl Learner<'_> {
 /// Where a run's files go by default: `runs/<run>`.
 pub fn default_run_dir(run: &RunId) -> PathBuf {
     PathBuf::from("runs").join(run.as_str())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use segdoom_proto::v1::EnvSteps;
+
+    fn chunk(actor: &str, sequence: u64, versions: &[u64], rollout_end: bool) -> Vec<u8> {
+        let steps =
+            versions.iter().map(|&v| Step { policy_version: v, vector_obs: vec![0.0; 4], ..Step::default() }).collect();
+        RolloutChunk {
+            actor_id: actor.into(),
+            run_id: "r".into(),
+            sequence,
+            policy_version: versions.first().copied().unwrap_or(0),
+            envs: vec![EnvSteps { env_index: 0, steps, ..EnvSteps::default() }],
+            rollout_end,
+        }
+        .encode_to_vec()
+    }
+
+    #[test]
+    fn stale_samples_gaps_and_garbage_are_dropped_and_counted() {
+        let spec = NetworkSpec::mlp(4, 2);
+        let run = RunId::new("r").unwrap();
+        let dir = std::path::PathBuf::from("/nonexistent");
+        let make = |config: &'static LearnerConfig| Learner {
+            config,
+            config_toml: "",
+            spec: Box::leak(Box::new(spec.clone())),
+            run: Box::leak(Box::new(run.clone())),
+            run_dir: Box::leak(Box::new(dir.clone())),
+            policy: Policy::new(spec.clone(), tch::Device::Cpu, 0).unwrap(),
+            rng: SplitMix64(0),
+            streams: BTreeMap::new(),
+            next_sequence: HashMap::new(),
+            done: BTreeSet::new(),
+            window: EpisodeWindow::default(),
+        };
+        let sync: &'static LearnerConfig = Box::leak(Box::default());
+        let mut l = make(sync);
+        assert_eq!(l.accept(b"\x0f garbage", 3), 0, "malformed: nothing to count, nothing kept");
+        // Version 3 acts now: in sync mode only its samples are kept.
+        assert_eq!(l.accept(&chunk("a", 0, &[3, 3, 2], false), 3), 1);
+        assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 2);
+        // Sequence 1 never arrives: the partial rollout goes, never spliced.
+        assert_eq!(l.accept(&chunk("a", 2, &[3], true), 3), 2);
+        assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 1);
+        assert!(l.done.contains("a"));
+        // Another run's chunk is dropped whole.
+        let mut other = segdoom_proto::decode::<RolloutChunk>(&chunk("b", 0, &[3, 3], false)).unwrap();
+        other.run_id = "x".into();
+        assert_eq!(l.accept(&other.encode_to_vec(), 3), 2);
+        let (rollout, samples, lag) = l.rollout(3).unwrap();
+        assert_eq!((rollout.len(), samples, lag), (1, 1, 0.0));
+
+        let lagged: &'static LearnerConfig =
+            Box::leak(Box::new(LearnerConfig { mode: Mode::Async, max_policy_lag: 1, ..LearnerConfig::default() }));
+        let mut l = make(lagged);
+        assert_eq!(l.accept(&chunk("a", 0, &[5, 4, 3, 6], false), 5), 2, "too old (3) and not yet published (6)");
+        let live: BTreeSet<String> = ["a".to_string()].into();
+        assert!(!l.async_ready(&live), "2 of n_steps samples");
+        let (_, samples, lag) = l.rollout(5).unwrap();
+        assert_eq!((samples, lag), (2, 0.5));
+    }
 }

@@ -142,7 +142,11 @@ fn load(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String)> {
         config.learner.ppo.total_steps = n;
     }
     config.actor.run.clone_from(&config.run);
-    config.actor.rollout_steps = Some(config.learner.ppo.n_steps);
+    // Sync actors wait after each rollout; async ones never do.
+    config.actor.rollout_steps = match config.learner.mode {
+        segdoom_learner::service::Mode::Sync => Some(config.learner.ppo.n_steps),
+        segdoom_learner::service::Mode::Async => None,
+    };
     config.validate()?;
     Ok((config, text))
 }

@@ -128,3 +128,33 @@ fn resume_continues_and_bad_configs_stop_at_start() {
         assert!(!dir.path().join("b/checkpoint").exists(), "nothing starts on a bad config");
     }
 }
+
+#[test]
+fn async_mode_learns_and_reports_policy_lag() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset =
+        std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/cartpole.toml")).unwrap();
+    let cfg = dir.path().join("async.toml");
+    let body = preset
+        .replace("run = \"cartpole\"", "run = \"cartpole-async\"")
+        .replace("batch_wait_ms = 1000.0", "batch_wait_ms = 0.5")
+        .replace("[learner]\n", "[learner]\nmode = \"async\"\nmax_policy_lag = 2\n");
+    std::fs::write(&cfg, body).unwrap();
+    let run_dir = dir.path().join("a");
+    let out = segdoom(
+        &["train", "--config", cfg.to_str().unwrap(), "--run-dir", run_dir.to_str().unwrap(), "--total-steps", "40000"],
+        dir.path(),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let m = metrics(&run_dir);
+    let lag: Vec<f64> = m["train/policy_lag"].iter().map(|v| v.unwrap()).collect();
+    assert!(lag.iter().any(|&l| l > 0.0), "actors kept collecting during updates: {lag:?}");
+    assert!(lag.iter().all(|&l| l <= 2.0), "nothing older than max_policy_lag is trained on");
+    let reward: Vec<f64> = m["rollout/ep_rew_mean"].iter().filter_map(|v| *v).collect();
+    assert!(reward.last().unwrap() > &100.0, "async PPO learns too (random: ~22): {:?}", reward.last());
+    let dropped = m["train/dropped_samples"].last().unwrap().unwrap();
+    let trained = m["time/total_timesteps"].last().unwrap().unwrap();
+    // Actors outrun a learner that trains 20 epochs per 256 samples: what
+    // falls more than max_policy_lag behind is dropped and counted.
+    assert!(dropped > 0.0, "stale samples are dropped and counted: {dropped} beside {trained} trained");
+}
