@@ -64,6 +64,9 @@ pub struct ActorConfig {
     pub weights_query_ms: u64,
     /// Attempts to restart a failed environment before the actor gives up.
     pub max_restarts: u32,
+    /// Seconds a step may take before its environment counts as hung and is
+    /// replaced (an engine can die leaving ViZDoom's client waiting forever).
+    pub step_timeout_s: f64,
     /// Seconds between `ComponentStats` messages.
     pub stats_interval_s: f64,
     /// The environment.
@@ -86,6 +89,7 @@ impl Default for ActorConfig {
             torch_threads: None,
             weights_query_ms: 2000,
             max_restarts: 3,
+            step_timeout_s: 60.0,
             stats_interval_s: 5.0,
             env: EnvConfig::default(),
         }
@@ -107,6 +111,9 @@ impl Validate for ActorConfig {
         }
         if self.chunk_steps == 0 {
             return Err(ConfigValue { field: "chunk_steps", message: "must be at least 1".into() });
+        }
+        if !self.step_timeout_s.is_finite() || self.step_timeout_s <= 0.0 {
+            return Err(ConfigValue { field: "step_timeout_s", message: "must be positive (seconds)".into() });
         }
         if !self.stats_interval_s.is_finite() || self.stats_interval_s <= 0.0 {
             return Err(ConfigValue { field: "stats_interval_s", message: "must be positive".into() });
@@ -179,6 +186,8 @@ struct EnvState {
     obs: EnvObs,
     /// In flight: the observation acted on, the choice and the acting version.
     acted: Option<(EnvObs, Choice, u64)>,
+    /// When the step in flight was handed over (None once given up on).
+    dispatched: Option<Instant>,
     /// Steps not yet published.
     pending: Vec<Step>,
     /// The next step starts a trajectory.
@@ -268,7 +277,15 @@ pub fn run(
     }
     let states = first
         .into_iter()
-        .map(|obs| EnvState { obs, acted: None, pending: Vec::new(), episode_start: true, episode: 0, steps: 0 })
+        .map(|obs| EnvState {
+            obs,
+            acted: None,
+            dispatched: None,
+            pending: Vec::new(),
+            episode_start: true,
+            episode: 0,
+            steps: 0,
+        })
         .collect();
     let mut actor = ActorLoop {
         config,
@@ -345,6 +362,7 @@ impl ActorLoop<'_> {
                 self.report.steps += 1;
                 self.report.steps_per_env = self.states.iter().map(|s| s.steps).min().unwrap_or(0);
             }
+            self.replace_hung()?;
             let pending: usize = self.states.iter().map(|s| s.pending.len()).sum();
             if pending >= self.config.chunk_steps as usize * self.states.len() {
                 self.publish_chunk(false)?;
@@ -372,6 +390,20 @@ impl ActorLoop<'_> {
         Ok(report)
     }
 
+    /// Replaces environments whose step has not returned within the timeout.
+    fn replace_hung(&mut self) -> Result<()> {
+        let limit = Duration::from_secs_f64(self.config.step_timeout_s.max(0.1));
+        for i in 0..self.states.len() {
+            if self.states[i].dispatched.is_some_and(|t| t.elapsed() > limit) {
+                self.states[i].dispatched = None;
+                let why = format!("no answer within {:.0} s", limit.as_secs_f64());
+                tracing::warn!(env = i, "{why}: replacing the environment");
+                self.envs.replace(i, why)?;
+            }
+        }
+        Ok(())
+    }
+
     fn apply_weights(&mut self, bytes: &[u8]) {
         match self.acting.apply(self.run.as_str(), bytes) {
             Ok(v) if self.config.policy == PolicyKind::Network => tracing::info!(version = v, "new policy weights"),
@@ -390,6 +422,7 @@ impl ActorLoop<'_> {
         let choices = self.acting.act(ready, &refs)?;
         for (&i, choice) in ready.iter().zip(choices) {
             self.envs.dispatch(i, choice.action)?;
+            self.states[i].dispatched = Some(Instant::now());
             let obs = std::mem::take(&mut self.states[i].obs);
             self.states[i].acted = Some((obs, choice, version));
         }
@@ -398,6 +431,7 @@ impl ActorLoop<'_> {
 
     fn finish_step(&mut self, i: usize, outcome: Outcome) -> Result<()> {
         let state = &mut self.states[i];
+        state.dispatched = None;
         let Some((acted_on, choice, version)) = state.acted.take() else {
             return Err(Error::Config(format!("environment {i} answered without an action")));
         };

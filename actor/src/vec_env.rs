@@ -11,6 +11,8 @@
 //! is started again in its thread; the actor hears [`Outcome::Restarted`]
 //! with the new episode's first observation and drops the broken episode.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
 use std::thread::JoinHandle;
 
@@ -46,13 +48,49 @@ enum Reply {
 struct Worker {
     commands: Sender<Command>,
     thread: Option<JoinHandle<()>>,
+    /// Set when the thread has finished (so Drop never joins a stuck one).
+    exited: Arc<AtomicBool>,
+    /// Replacements of this env so far; replies of older ones are ignored.
+    generation: u64,
+    /// Why it was replaced, until the replacement's first observation arrives.
+    replaced: Option<String>,
 }
+
+type Replies = (usize, u64, Reply);
 
 /// The environments of one actor.
 pub struct VecEnv {
     workers: Vec<Worker>,
-    replies: Receiver<(usize, Reply)>,
+    replies: Receiver<Replies>,
+    reply_tx: Sender<Replies>,
+    config: EnvConfig,
+    seed: u64,
+    max_restarts: u32,
     spec: NetworkSpec,
+}
+
+fn spawn_worker(
+    index: usize,
+    generation: u64,
+    config: &EnvConfig,
+    seed: u64,
+    max_restarts: u32,
+    reply_tx: &Sender<Replies>,
+) -> Result<Worker> {
+    let (commands, command_rx) = channel();
+    let (config, reply_tx) = (config.clone(), reply_tx.clone());
+    let exited = Arc::new(AtomicBool::new(false));
+    let done = exited.clone();
+    // A replacement plays another seed than the env it replaces.
+    let seed = seed.wrapping_add(generation.wrapping_mul(7919));
+    let thread = std::thread::Builder::new()
+        .name(format!("env-{index}"))
+        .spawn(move || {
+            run_worker(index, generation, config, seed, max_restarts, command_rx, reply_tx);
+            done.store(true, Ordering::SeqCst);
+        })
+        .map_err(|e| Error::Config(format!("cannot start an environment thread: {e}")))?;
+    Ok(Worker { commands, thread: Some(thread), exited, generation, replaced: None })
 }
 
 /// Starts a replacement environment, trying up to `max_restarts` times.
@@ -73,20 +111,21 @@ fn restart(config: &EnvConfig, seed: u64, attempt: &mut u64, max_restarts: u32, 
 
 fn run_worker(
     index: usize,
+    generation: u64,
     config: EnvConfig,
     seed: u64,
     max_restarts: u32,
     commands: Receiver<Command>,
-    replies: Sender<(usize, Reply)>,
+    replies: Sender<Replies>,
 ) {
     let started = Env::start(&config, seed).and_then(|mut env| env.reset().map(|obs| (env, obs)));
     let mut env = match started {
         Ok((env, obs)) => {
-            let _ = replies.send((index, Reply::Started(Ok((env.spec(), obs)))));
+            let _ = replies.send((index, generation, Reply::Started(Ok((env.spec(), obs)))));
             Some(env)
         }
         Err(e) => {
-            let _ = replies.send((index, Reply::Started(Err(e))));
+            let _ = replies.send((index, generation, Reply::Started(Err(e))));
             return;
         }
     };
@@ -106,7 +145,7 @@ fn run_worker(
             }
         };
         let failed = done.is_err();
-        if replies.send((index, Reply::Done(done))).is_err() || failed {
+        if replies.send((index, generation, Reply::Done(done))).is_err() || failed {
             break;
         }
     }
@@ -121,20 +160,12 @@ impl VecEnv {
         let (reply_tx, replies) = channel();
         let mut workers = Vec::with_capacity(n);
         for i in 0..n {
-            let (commands, command_rx) = channel();
-            let (config, reply_tx) = (config.clone(), reply_tx.clone());
-            let env_seed = seed.wrapping_add(i as u64);
-            let thread = std::thread::Builder::new()
-                .name(format!("env-{i}"))
-                .spawn(move || run_worker(i, config, env_seed, max_restarts, command_rx, reply_tx))
-                .map_err(|e| Error::Config(format!("cannot start an environment thread: {e}")))?;
-            workers.push(Worker { commands, thread: Some(thread) });
+            workers.push(spawn_worker(i, 0, config, seed.wrapping_add(i as u64), max_restarts, &reply_tx)?);
         }
-        drop(reply_tx);
         let mut first: Vec<Option<EnvObs>> = vec![None; n];
         let mut spec: Option<NetworkSpec> = None;
         for _ in 0..n {
-            let Ok((i, Reply::Started(started))) = replies.recv() else {
+            let Ok((i, _, Reply::Started(started))) = replies.recv() else {
                 return Err(Error::Config("an environment stopped while starting".into()));
             };
             let (s, obs) = started.map_err(|e| Error::Config(format!("environment {i}: {e}")))?;
@@ -146,7 +177,8 @@ impl VecEnv {
         }
         let spec = spec.ok_or_else(|| Error::Config("an actor needs at least one environment".into()))?;
         let first = first.into_iter().map(Option::unwrap_or_default).collect();
-        Ok((Self { workers, replies, spec }, first))
+        let config = config.clone();
+        Ok((Self { workers, replies, reply_tx, config, seed, max_restarts, spec }, first))
     }
 
     /// The network the environments need.
@@ -170,12 +202,35 @@ impl VecEnv {
         w.commands.send(Command::Step(action)).map_err(|_| Error::Config(format!("environment {i} has stopped")))
     }
 
+    /// Gives up on environment `i`, whose step does not return (an engine
+    /// killed while holding ViZDoom's message-queue lock leaves its client
+    /// waiting forever, seen here), and starts a replacement in a new thread.
+    /// The stuck thread is left behind (it holds no GIL: it waits inside
+    /// `make_action`); its outcome, if it ever comes, is ignored. The
+    /// replacement's first observation arrives as [`Outcome::Restarted`].
+    pub fn replace(&mut self, i: usize, why: String) -> Result<()> {
+        let Some(old) = self.workers.get(i) else { return Err(Error::Config(format!("no environment {i}"))) };
+        let generation = old.generation + 1;
+        let base = self.seed.wrapping_add(i as u64);
+        let mut new = spawn_worker(i, generation, &self.config, base, self.max_restarts, &self.reply_tx)?;
+        new.replaced = Some(why);
+        // Dropping the old handle detaches the stuck thread.
+        self.workers[i] = new;
+        Ok(())
+    }
+
     /// The next finished step of any environment, waiting at most `timeout`
     /// (`None` when nothing finished in time).
-    pub fn next(&self, timeout: std::time::Duration) -> Result<Option<(usize, Outcome)>> {
+    pub fn next(&mut self, timeout: std::time::Duration) -> Result<Option<(usize, Outcome)>> {
         match self.replies.recv_timeout(timeout) {
-            Ok((i, Reply::Done(outcome))) => Ok(Some((i, outcome?))),
-            Ok((i, Reply::Started(_))) => Err(Error::Config(format!("environment {i} started twice"))),
+            Ok((i, g, _)) if self.workers.get(i).is_none_or(|w| w.generation != g) => Ok(None),
+            Ok((i, _, Reply::Done(outcome))) => Ok(Some((i, outcome?))),
+            Ok((i, _, Reply::Started(started))) => {
+                let why = self.workers[i].replaced.take().unwrap_or_else(|| "restarted".into());
+                let (_, obs) = started
+                    .map_err(|e| Error::Config(format!("environment {i} failed ({why}) and could not restart: {e}")))?;
+                Ok(Some((i, Outcome::Restarted { error: why, obs })))
+            }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Ok(None),
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
                 Err(Error::Config("every environment has stopped".into()))
@@ -187,11 +242,20 @@ impl VecEnv {
 impl Drop for VecEnv {
     fn drop(&mut self) {
         // Closing the command channels ends every worker, which closes its
-        // engine; wait for them so no engine process outlives the actor.
-        let threads: Vec<_> = self.workers.iter_mut().filter_map(|w| w.thread.take()).collect();
-        self.workers.clear();
-        for t in threads {
-            let _ = t.join();
+        // engine; wait for them so no engine process outlives the actor, but
+        // never for one stuck inside ViZDoom (30 s at most).
+        let workers: Vec<(Option<JoinHandle<()>>, Arc<AtomicBool>)> =
+            self.workers.drain(..).map(|mut w| (w.thread.take(), w.exited.clone())).collect();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        for (thread, exited) in workers {
+            while !exited.load(Ordering::SeqCst) && std::time::Instant::now() < deadline {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+            if exited.load(Ordering::SeqCst)
+                && let Some(t) = thread
+            {
+                let _ = t.join();
+            }
         }
     }
 }

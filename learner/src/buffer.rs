@@ -6,7 +6,7 @@
 
 use std::collections::VecDeque;
 
-use segdoom_policy::obs::{decode_observation, preprocess};
+use segdoom_policy::obs::decode_batch;
 use segdoom_policy::{NetworkSpec, Representation};
 use segdoom_proto::v1::{EncodedFrame, Step};
 use tch::{Device, Tensor};
@@ -196,19 +196,15 @@ impl Rollout {
             let flat: Vec<f32> = idx.iter().flat_map(|&i| self.vectors[i * d..(i + 1) * d].iter().copied()).collect();
             Tensor::from_slice(&flat).view([n, d as i64]).to_device(device)
         } else {
-            let c = spec.channels() as usize;
-            let plane = (spec.height * spec.width) as usize;
-            let mut bytes = vec![0u8; idx.len() * c * plane];
-            let mut scratch = Vec::new();
-            let mut frames = Vec::with_capacity(self.frames_per_obs);
-            for (&i, out) in idx.iter().zip(bytes.chunks_exact_mut(c * plane)) {
-                frames.clear();
-                let ids = &self.obs_frames[i * self.frames_per_obs..(i + 1) * self.frames_per_obs];
-                frames.extend(ids.iter().map(|&f| self.frames[f as usize].clone()));
-                decode_observation(spec, &frames, out, &mut scratch).map_err(|e| Error::Rollout(e.to_string()))?;
-            }
-            let t = Tensor::from_slice(&bytes).view([n, c as i64, i64::from(spec.height), i64::from(spec.width)]);
-            preprocess(spec, &t.to_device(device))
+            // Frames are shared buffers: the clones copy no pixel data.
+            let batch: Vec<Vec<EncodedFrame>> = idx
+                .iter()
+                .map(|&i| {
+                    let ids = &self.obs_frames[i * self.frames_per_obs..(i + 1) * self.frames_per_obs];
+                    ids.iter().map(|&f| self.frames[f as usize].clone()).collect()
+                })
+                .collect();
+            decode_batch(spec, &batch, device).map_err(|e| Error::Rollout(e.to_string()))?
         };
         let pick_f = |v: &[f32]| Tensor::from_slice(&idx.iter().map(|&i| v[i]).collect::<Vec<_>>()).to_device(device);
         Ok(Minibatch {

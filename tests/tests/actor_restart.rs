@@ -60,6 +60,9 @@ fn a_killed_engine_is_restarted_and_its_episode_dropped() {
         chunk_steps: 40,
         policy: PolicyKind::Random,
         weights_query_ms: 100,
+        // A killed engine can leave ViZDoom's client waiting forever (when
+        // it died holding the message-queue lock): then this timeout acts.
+        step_timeout_s: 5.0,
         ..ActorConfig::default()
     };
     let actor = std::thread::spawn(move || {
