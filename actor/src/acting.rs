@@ -236,13 +236,7 @@ mod tests {
     use prost::Message;
 
     fn weights(run: &str, version: u64, policy: &Policy) -> Vec<u8> {
-        PolicyWeights {
-            run_id: run.into(),
-            version,
-            safetensors: policy.to_safetensors().unwrap().into(),
-            spec: Some(policy.spec().to_wire()),
-        }
-        .encode_to_vec()
+        policy.to_weights_message(run, version).unwrap()
     }
 
     #[test]

@@ -19,11 +19,10 @@ use std::sync::mpsc::{Receiver, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use prost::Message;
 use segdoom_common::keys::{self, ComponentKind, RunId};
 use segdoom_common::shutdown::Shutdown;
 use segdoom_policy::{NetworkSpec, Policy, SplitMix64};
-use segdoom_proto::v1::{EpisodeSummary, PolicyWeights, RolloutChunk, Step};
+use segdoom_proto::v1::{EpisodeSummary, RolloutChunk, Step};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
@@ -282,13 +281,7 @@ pub fn run(
         window: EpisodeWindow { seen: state.episodes, ..EpisodeWindow::default() },
     };
     let publish = |policy: &Policy, version: u64| -> Result<()> {
-        let bytes = PolicyWeights {
-            run_id: run.to_string(),
-            version,
-            safetensors: policy.to_safetensors().map_err(|e| Error::Config(e.to_string()))?.into(),
-            spec: Some(policy.spec().to_wire()),
-        }
-        .encode_to_vec();
+        let bytes = policy.to_weights_message(run.as_str(), version).map_err(|e| Error::Config(e.to_string()))?;
         *latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = bytes.clone();
         weights_pub.put(bytes).wait().map_err(bus_err)
     };
@@ -483,6 +476,7 @@ pub fn default_run_dir(run: &RunId) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use prost::Message;
     use segdoom_proto::v1::EnvSteps;
 
     fn chunk(actor: &str, sequence: u64, versions: &[u64], rollout_end: bool) -> Vec<u8> {

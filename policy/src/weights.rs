@@ -74,6 +74,19 @@ impl Policy {
         Ok(())
     }
 
+    /// The weights as the bus carries them: an encoded `PolicyWeights` of
+    /// `run_id` at `version` (what the learner publishes, the actor applies).
+    pub fn to_weights_message(&self, run_id: &str, version: u64) -> Result<Vec<u8>> {
+        use prost::Message;
+        Ok(segdoom_proto::v1::PolicyWeights {
+            run_id: run_id.to_string(),
+            version,
+            safetensors: self.to_safetensors()?.into(),
+            spec: Some(self.spec().to_wire()),
+        }
+        .encode_to_vec())
+    }
+
     /// The spec stored in a safetensors file's metadata.
     pub fn spec_of_safetensors(bytes: &[u8]) -> Result<NetworkSpec> {
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(werr)?;

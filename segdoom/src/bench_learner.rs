@@ -177,9 +177,10 @@ fn throughput(
     });
     let case_file = dir.path().join("case.json");
     std::fs::write(&case_file, case.to_string())?;
+    std::fs::write(dir.path().join("ppo_sb3.py"), PPO_SB3)?;
+    std::fs::write(dir.path().join("policy_torch.py"), POLICY_TORCH)?;
     let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
-        .arg("-c")
-        .arg(SB3_CHECK)
+        .arg(dir.path().join("ppo_sb3.py"))
         .arg(&case_file)
         .output()
         .context("cannot run the venv's python for SB3")?;
@@ -199,13 +200,10 @@ fn throughput(
     })
 }
 
-/// SB3's side, the same script the update test uses.
-const SB3_CHECK: &str = concat!(
-    "import runpy, sys\nsys.argv = ['ppo_sb3.py', sys.argv[1]]\nsys.path.insert(0, ",
-    "'",
-    env!("CARGO_MANIFEST_DIR"),
-    "/../python/checks')\nrunpy.run_path(sys.path[0] + '/ppo_sb3.py', run_name='__main__')\n"
-);
+/// SB3's side: the script the update test uses, and the torch network it
+/// imports, built in so the installed binary needs no checkout.
+const PPO_SB3: &str = include_str!("../../python/checks/ppo_sb3.py");
+const POLICY_TORCH: &str = include_str!("../../python/checks/policy_torch.py");
 
 /// Runs the benchmark.
 pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {

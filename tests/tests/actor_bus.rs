@@ -20,7 +20,7 @@ use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, ComponentKind, RunId};
 use segdoom_common::shutdown::Shutdown;
 use segdoom_policy::{NetworkSpec, Policy, Representation};
-use segdoom_proto::v1::{EpisodeSummary, GameVariables, PolicyWeights, RolloutChunk};
+use segdoom_proto::v1::{EpisodeSummary, GameVariables, RolloutChunk};
 use zenoh::Wait;
 
 fn maps() -> PathBuf {
@@ -53,13 +53,7 @@ fn collect<M: Message + Default + Send + 'static>(
 }
 
 fn weights(run: &str, version: u64, policy: &Policy) -> Vec<u8> {
-    PolicyWeights {
-        run_id: run.into(),
-        version,
-        safetensors: policy.to_safetensors().unwrap().into(),
-        spec: Some(policy.spec().to_wire()),
-    }
-    .encode_to_vec()
+    policy.to_weights_message(run, version).unwrap()
 }
 
 /// The fixed-mode thesis reward of a step, from the game variables before
