@@ -44,6 +44,10 @@ pub struct DoomEnvConfig {
     pub game: GameConfig,
     /// The reward (thesis defaults).
     pub reward: RewardConfig,
+    /// Also encode every observation's RGB frame and ground-truth mask for
+    /// episode logs (set from the actor's `capture`, not from env configs).
+    #[serde(skip)]
+    pub capture: bool,
 }
 
 impl Default for DoomEnvConfig {
@@ -53,6 +57,7 @@ impl Default for DoomEnvConfig {
             stack: 4,
             game: GameConfig::default(),
             reward: RewardConfig::default(),
+            capture: false,
         }
     }
 }
@@ -96,6 +101,11 @@ pub struct EnvObs {
     pub vector: Vec<f32>,
     /// The frames a rollout step carries (the newest only, for SS(k)).
     pub frames: Vec<EncodedFrame>,
+    /// With capture on: the RGB frame (LZ4) and the ground-truth mask, for
+    /// episode logs; empty otherwise.
+    pub capture: Vec<EncodedFrame>,
+    /// With capture on: the game variables this frame shows.
+    pub capture_vars: Option<GameVariables>,
 }
 
 /// What an episode did.
@@ -296,8 +306,14 @@ impl DoomEnv {
             }
             let mut input = vec![0u8; channels(repr, stack.depth()) * mask.len()];
             assemble(repr, s.rgb, stack, &mut input)?;
-            let frames = wire_frames(repr, s.rgb, mask, MaskShape::new(h, w), mask::CLASS_NAMES.len() as u32)?;
-            Ok((EnvObs { input, vector: Vec::new(), frames }, s.vars))
+            let (shape, classes) = (MaskShape::new(h, w), mask::CLASS_NAMES.len() as u32);
+            let frames = wire_frames(repr, s.rgb, mask, shape, classes)?;
+            let (capture, capture_vars) = if config.capture {
+                (wire_frames(Representation::RgbSs, s.rgb, mask, shape, classes)?, Some(wire_vars(&s.vars, false)))
+            } else {
+                (Vec::new(), None)
+            };
+            Ok((EnvObs { input, vector: Vec::new(), frames, capture, capture_vars }, s.vars))
         })?;
         out.transpose()
     }
@@ -415,7 +431,7 @@ impl GymRunner {
                 let mut input = vec![0u8; rgb.len()];
                 assemble(Representation::Rgb, &rgb, &FrameStack::new(1), &mut input)?;
                 let frames = vec![encode_image(ImageCodec::Lz4, &rgb, height, width, 3)?];
-                EnvObs { input, vector: Vec::new(), frames }
+                EnvObs { input, frames, ..EnvObs::default() }
             }
         })
     }

@@ -17,7 +17,10 @@ use prost::Message;
 use segdoom_common::config::Validate;
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::shutdown::Shutdown;
-use segdoom_proto::v1::{ComponentStats, EnvSteps, EpisodeSummary, PolicyWeights, RolloutChunk, Step, WeaponShare};
+use segdoom_proto::v1::{
+    CaptureFrame, ComponentStats, EnvSteps, EpisodeSummary, GameVariables, PolicyWeights, RolloutChunk, Step,
+    WeaponShare,
+};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
@@ -69,6 +72,10 @@ pub struct ActorConfig {
     pub step_timeout_s: f64,
     /// Seconds between `ComponentStats` messages.
     pub stats_interval_s: f64,
+    /// Also publish a `CaptureFrame` per agent step on
+    /// `segdoom/<run>/capture/<id>` (RGB, ground-truth mask, action, reward,
+    /// game variables) for episode logs (`segdoom recorder`); ViZDoom only.
+    pub capture: bool,
     /// The environment.
     pub env: EnvConfig,
 }
@@ -91,6 +98,7 @@ impl Default for ActorConfig {
             max_restarts: 3,
             step_timeout_s: 60.0,
             stats_interval_s: 5.0,
+            capture: false,
             env: EnvConfig::default(),
         }
     }
@@ -117,6 +125,12 @@ impl Validate for ActorConfig {
         }
         if !self.stats_interval_s.is_finite() || self.stats_interval_s <= 0.0 {
             return Err(ConfigValue { field: "stats_interval_s", message: "must be positive".into() });
+        }
+        if self.capture && !matches!(self.env, EnvConfig::Doom(_)) {
+            return Err(ConfigValue {
+                field: "capture",
+                message: "episode capture records ViZDoom games (RGB and masks); this env is Gymnasium".into(),
+            });
         }
         self.env.validate().map_err(|e| ConfigValue { field: "env", message: e.to_string() })
     }
@@ -194,6 +208,8 @@ struct EnvState {
     episode_start: bool,
     /// Index of the running episode.
     episode: u64,
+    /// Steps of the running episode so far.
+    episode_steps: u32,
     /// Steps finished.
     steps: u64,
 }
@@ -203,6 +219,8 @@ struct Outbox {
     rollouts: zenoh::pubsub::Publisher<'static>,
     episodes: zenoh::pubsub::Publisher<'static>,
     stats: zenoh::pubsub::Publisher<'static>,
+    /// With `capture` on.
+    capture: Option<zenoh::pubsub::Publisher<'static>>,
 }
 
 /// The actor loop's state.
@@ -245,6 +263,19 @@ pub fn run(
             .map_err(bus_err)?,
         episodes: session.declare_publisher(keys::episode(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?,
         stats: session.declare_publisher(keys::stats(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?,
+        // Episode logs are meant to be complete: a slow recorder slows the
+        // actor rather than losing frames.
+        capture: if config.capture {
+            Some(
+                session
+                    .declare_publisher(keys::capture(&run, &id).map_err(bus_err)?)
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                    .map_err(bus_err)?,
+            )
+        } else {
+            None
+        },
     };
     let slot = WeightsSlot::default();
     let inbox = slot.clone();
@@ -258,7 +289,11 @@ pub fn run(
         tch::set_num_threads(n.max(1) as i32);
     }
     tracing::info!(actor = %id, run = %run, envs = config.envs, "starting environments");
-    let (envs, first) = VecEnv::start(&config.env, config.envs as usize, config.seed, config.max_restarts)?;
+    let mut env = config.env.clone();
+    if let EnvConfig::Doom(d) = &mut env {
+        d.capture = config.capture;
+    }
+    let (envs, first) = VecEnv::start(&env, config.envs as usize, config.seed, config.max_restarts)?;
     let acting = Acting::new(config.policy, envs.spec(), &config.device, config.seed, config.deterministic)?;
     if config.policy == PolicyKind::Network {
         tracing::info!(
@@ -284,6 +319,7 @@ pub fn run(
             pending: Vec::new(),
             episode_start: true,
             episode: 0,
+            episode_steps: 0,
             steps: 0,
         })
         .collect();
@@ -446,6 +482,18 @@ impl ActorLoop<'_> {
                     bootstrap_value = self.acting.values(&[&f])?.first().copied().unwrap_or(choice.value);
                 }
                 let state = &mut self.states[i];
+                let episode_start = std::mem::take(&mut state.episode_start);
+                if let Some(publisher) = &self.out.capture {
+                    let frame = capture_frame(
+                        (&self.run, &self.id, i, state.episode, state.episode_steps),
+                        &acted_on,
+                        &choice,
+                        (s.reward, s.vars.as_ref(), s.ended.is_some()),
+                        (episode_start, version),
+                    );
+                    publisher.put(frame.encode_to_vec()).wait().map_err(bus_err)?;
+                }
+                state.episode_steps += 1;
                 state.pending.push(Step {
                     frames: acted_on.frames,
                     vector_obs: acted_on.vector,
@@ -457,11 +505,12 @@ impl ActorLoop<'_> {
                     value: choice.value,
                     game_variables: s.vars,
                     policy_version: version,
-                    episode_start: std::mem::take(&mut state.episode_start),
+                    episode_start,
                     bootstrap_value,
                 });
                 if let Some(ended) = s.ended {
                     state.episode_start = true;
+                    state.episode_steps = 0;
                     let summary = summary(&self.run, &self.id, i, state.episode, &ended, version);
                     state.episode += 1;
                     self.report.episodes += 1;
@@ -473,6 +522,7 @@ impl ActorLoop<'_> {
                 self.report.restarts += 1;
                 self.report.episodes_dropped += 1;
                 state.episode += 1;
+                state.episode_steps = 0;
                 // Drop the unpublished steps of the broken episode; steps of
                 // it already published end without a successor, which the
                 // next step's episode_start tells the learner.
@@ -590,6 +640,36 @@ fn summary(run: &RunId, id: &ComponentId, env: usize, episode: u64, e: &EpisodeS
             .collect(),
         policy_version: version,
         online_miou: None,
+    }
+}
+
+/// One step for episode logs: the frames acted on, the action, what followed.
+fn capture_frame(
+    (run, id, env, episode, step): (&RunId, &ComponentId, usize, u64, u32),
+    acted_on: &EnvObs,
+    choice: &Choice,
+    (reward, vars, episode_end): (f64, Option<&GameVariables>, bool),
+    (episode_start, policy_version): (bool, u64),
+) -> CaptureFrame {
+    let mut frames = acted_on.capture.iter().cloned();
+    CaptureFrame {
+        actor_id: id.to_string(),
+        run_id: run.to_string(),
+        env_index: env as u32,
+        episode,
+        step,
+        rgb: frames.next(),
+        ss: frames.next(),
+        action: choice.action as u32,
+        reward: reward as f32,
+        game_variables: vars.cloned(),
+        episode_start,
+        episode_end,
+        timestamp_ns: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64),
+        observation_variables: acted_on.capture_vars.clone(),
+        policy_version,
     }
 }
 

@@ -6,6 +6,8 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
+use segdoom_proto::v1::EpisodeSummary;
+
 use crate::service::Progress;
 use crate::tb::EventWriter;
 use crate::{Error, Result};
@@ -34,10 +36,74 @@ pub const COLUMNS: [&str; 20] = [
     "train/dropped_samples",
 ];
 
+/// The columns of an episode log (`episodes.csv`), one row per finished episode.
+pub const EPISODE_COLUMNS: [&str; 12] = [
+    "time/total_timesteps",
+    "policy_version",
+    "actor",
+    "env",
+    "episode",
+    "frags",
+    "deaths",
+    "damage",
+    "return",
+    "length",
+    "steps_per_second",
+    "shotgun_share",
+];
+
+/// One row per finished episode, as the actors summarised it; what plots of
+/// frags over training (and `segdoom eval`'s baselines) are drawn from.
+pub struct EpisodeCsv {
+    path: std::path::PathBuf,
+    out: BufWriter<File>,
+}
+
+impl EpisodeCsv {
+    /// Opens `path` for appending, writing the header to a new file.
+    pub fn append(path: &Path) -> Result<Self> {
+        let fresh = !path.exists() || std::fs::metadata(path).is_ok_and(|m| m.len() == 0);
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(io(path))?;
+        let mut out = BufWriter::new(file);
+        if fresh {
+            writeln!(out, "{}", EPISODE_COLUMNS.join(",")).map_err(io(path))?;
+            out.flush().map_err(io(path))?;
+        }
+        Ok(Self { path: path.to_path_buf(), out })
+    }
+
+    /// Appends one episode, seen when the learner stood at `steps`.
+    pub fn record(&mut self, steps: u64, e: &EpisodeSummary) -> Result<()> {
+        // SELECTED_WEAPON 3 is the shotgun (DESIGN.md section 5).
+        let shotgun = e.weapons.iter().filter(|w| w.weapon == 3).map(|w| w.share).sum::<f32>();
+        // Actor ids are RunId-like (no commas), but a foreign one must not
+        // break the columns.
+        let actor = e.actor_id.replace([',', '\n', '\r'], "_");
+        writeln!(
+            self.out,
+            "{steps},{},{actor},{},{},{},{},{},{},{},{},{}",
+            e.policy_version,
+            e.env_index,
+            e.episode,
+            e.frags,
+            e.deaths,
+            e.damage,
+            e.total_reward,
+            e.length,
+            e.steps_per_second,
+            shotgun
+        )
+        .and_then(|()| self.out.flush())
+        .map_err(io(&self.path))
+    }
+}
+
 /// CSV and TensorBoard writers of a run.
 pub struct Metrics {
     csv: BufWriter<File>,
     tb: EventWriter,
+    /// `run_dir/episodes.csv`.
+    pub episodes: EpisodeCsv,
 }
 
 fn io(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
@@ -58,7 +124,8 @@ impl Metrics {
         }
         let tb_dir = run_dir.join("tb");
         let tb = EventWriter::create(&tb_dir).map_err(io(&tb_dir))?;
-        Ok(Self { csv, tb })
+        let episodes = EpisodeCsv::append(&run_dir.join("episodes.csv"))?;
+        Ok(Self { csv, tb, episodes })
     }
 
     /// Records one update.

@@ -294,6 +294,7 @@ pub fn run(
         for bytes in episodes.try_iter() {
             if let Ok(e) = segdoom_proto::decode::<EpisodeSummary>(&bytes) {
                 learner.window.push(&e);
+                metrics.episodes.record(progress.steps, &e)?;
             }
         }
         match chunks.recv_timeout(Duration::from_millis(50)) {

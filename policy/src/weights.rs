@@ -22,6 +22,36 @@ fn werr(e: impl std::fmt::Display) -> Error {
     Error::Weights(e.to_string())
 }
 
+/// Loads a safetensors state dict into `vs` by name (PyTorch's names, as tch
+/// keeps them): every variable must be present with its shape and float32;
+/// a tensor the store lacks is an error unless it is a `num_batches_tracked`
+/// counter or starts with one of `ignore` (e.g. torchvision's
+/// `aux_classifier.`).
+pub fn load_var_store(vs: &tch::nn::VarStore, bytes: &[u8], ignore: &[&str]) -> Result<()> {
+    let st = SafeTensors::deserialize(bytes).map_err(werr)?;
+    let mut vars = vs.variables();
+    for name in st.names() {
+        let ignored = name.ends_with(NUM_BATCHES) || ignore.iter().any(|p| name.starts_with(p));
+        if !vars.contains_key(name) && !ignored {
+            return Err(Error::Weights(format!("unexpected tensor {name} for this network")));
+        }
+    }
+    for (name, var) in vars.iter_mut() {
+        let view = st.tensor(name).map_err(|_| Error::Weights(format!("missing tensor {name}")))?;
+        let want: Vec<usize> = var.size().iter().map(|&d| d as usize).collect();
+        if view.shape() != want.as_slice() || view.dtype() != Dtype::F32 {
+            return Err(Error::Weights(format!(
+                "{name}: {:?} {:?}, the network needs F32 {want:?}",
+                view.dtype(),
+                view.shape()
+            )));
+        }
+        let src = Tensor::f_from_data_size(view.data(), &var.size(), Kind::Float)?.to_device(var.device());
+        tch::no_grad(|| var.f_copy_(&src))?;
+    }
+    Ok(())
+}
+
 impl Policy {
     /// The weights as safetensors bytes.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
@@ -51,27 +81,7 @@ impl Policy {
     /// Loads weights into this network: every variable must be present with its
     /// shape; anything else except `num_batches_tracked` is an error.
     pub fn load_safetensors(&mut self, bytes: &[u8]) -> Result<()> {
-        let st = SafeTensors::deserialize(bytes).map_err(werr)?;
-        let mut vars = self.var_store().variables();
-        for name in st.names() {
-            if !vars.contains_key(name) && !name.ends_with(NUM_BATCHES) {
-                return Err(Error::Weights(format!("unexpected tensor {name} for this network")));
-            }
-        }
-        for (name, var) in vars.iter_mut() {
-            let view = st.tensor(name).map_err(|_| Error::Weights(format!("missing tensor {name}")))?;
-            let want: Vec<usize> = var.size().iter().map(|&d| d as usize).collect();
-            if view.shape() != want.as_slice() || view.dtype() != Dtype::F32 {
-                return Err(Error::Weights(format!(
-                    "{name}: {:?} {:?}, the network needs F32 {want:?}",
-                    view.dtype(),
-                    view.shape()
-                )));
-            }
-            let src = Tensor::f_from_data_size(view.data(), &var.size(), Kind::Float)?.to_device(var.device());
-            tch::no_grad(|| var.f_copy_(&src))?;
-        }
-        Ok(())
+        load_var_store(self.var_store(), bytes, &[])
     }
 
     /// The weights as the bus carries them: an encoded `PolicyWeights` of

@@ -19,6 +19,29 @@ pub mod v1 {
     include!(concat!(env!("OUT_DIR"), "/segdoom.v1.rs"));
 }
 
+/// Foxglove's image messages, so MCAP viewers show episode logs as video.
+#[allow(missing_docs, clippy::all)]
+pub mod foxglove {
+    include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
+}
+
+/// The well-known types Foxglove's schemas use.
+#[allow(missing_docs, clippy::all)]
+pub mod google {
+    /// `google.protobuf`.
+    pub mod protobuf {
+        include!(concat!(env!("OUT_DIR"), "/google.protobuf.rs"));
+    }
+}
+
+/// The encoded `FileDescriptorSet` of `foxglove.RawImage` (with its imports).
+pub const FOXGLOVE_RAW_IMAGE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/foxglove_raw_image_descriptor.bin"));
+
+/// The encoded `FileDescriptorSet` of `foxglove.CompressedImage` (with its imports).
+pub const FOXGLOVE_COMPRESSED_IMAGE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/foxglove_compressed_image_descriptor.bin"));
+
 /// The encoded `FileDescriptorSet` of `segdoom.v1` (with its imports), as MCAP
 /// stores it for the `protobuf` schema encoding.
 pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/segdoom_v1_descriptor.bin"));

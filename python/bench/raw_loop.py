@@ -62,13 +62,18 @@ def add_bots(game, n):
         game.send_game_command("addbot")
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__)
+def game_arguments(p):
+    """The game flags make_game reads (shared with sb3_train.py)."""
     p.add_argument("--wad", required=True)
     p.add_argument("--map", default="MAP01")
     p.add_argument("--bots-cfg")
     p.add_argument("--bots", type=int, default=8)
     p.add_argument("--timeout", type=int, default=5250)
+    return p
+
+
+def main():
+    p = game_arguments(argparse.ArgumentParser(description=__doc__))
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--warmup", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)

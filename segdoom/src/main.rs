@@ -9,8 +9,13 @@ use clap::{Parser, Subcommand};
 mod actor_cmd;
 mod bench_cmd;
 mod bench_learner;
+mod bench_recorder;
+mod bench_train;
 mod codec_cmd;
+mod eval_cmd;
 mod game_args;
+mod log_cmd;
+mod plot;
 mod train_cmd;
 
 /// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
@@ -43,6 +48,14 @@ enum Command {
     /// Train: a PPO learner and N actor processes on loopback zenoh, one progress
     /// bar; Ctrl-C leaves a resumable checkpoint in the run directory.
     Train(train_cmd::TrainArgs),
+    /// Evaluate: play N episodes with a run's checkpoint (deterministic, as the
+    /// thesis scored agents) or a random policy, and report frags per episode.
+    Eval(eval_cmd::EvalArgs),
+    /// Record everything a run publishes into MCAP episode logs (zstd chunks,
+    /// Foxglove image channels, rotation); Ctrl-C finishes the file.
+    Recorder(log_cmd::RecorderArgs),
+    /// Use a recording: put it back on the bus, or compute its statistics.
+    Replay(log_cmd::ReplayArgs),
     /// Benchmarks with their baselines measured in the same run.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -58,6 +71,13 @@ enum BenchCommand {
     /// uint8 and SB3's float32 buffer, and PPO update samples/s against SB3's
     /// PPO.train() on the same samples.
     Learner(bench_learner::LearnerBenchArgs),
+    /// End-to-end env frames/s of `segdoom train` on the thesis SS preset
+    /// beside SB3's PPO with 4 SubprocVecEnv ViZDoom envs, same rollout,
+    /// batch, epochs and threads.
+    Train(bench_train::TrainBenchArgs),
+    /// Bytes per recorded agent step against the thesis' .npz of the same
+    /// frames, and recorder messages/s and MB/s against 8 actors' output.
+    Recorder(bench_recorder::RecorderBenchArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -81,8 +101,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Codec(CodecCommand::Bench(args)) => codec_cmd::bench(args),
         Command::Actor(args) => actor_cmd::actor(args),
         Command::Train(args) => train_cmd::train(args),
+        Command::Eval(args) => eval_cmd::eval(args),
+        Command::Recorder(args) => log_cmd::recorder(args),
+        Command::Replay(args) => log_cmd::replay(args),
         Command::Bench(BenchCommand::Actor(args)) => bench_cmd::actor(args),
         Command::Bench(BenchCommand::Learner(args)) => bench_learner::learner(args),
+        Command::Bench(BenchCommand::Train(args)) => bench_train::train(args),
+        Command::Bench(BenchCommand::Recorder(args)) => bench_recorder::recorder(args),
     }
 }
 

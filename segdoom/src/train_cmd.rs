@@ -17,13 +17,17 @@ use segdoom_learner::service::LearnerConfig;
 use serde::{Deserialize, Serialize};
 
 /// The presets in `configs/`, built in so `--preset` works anywhere.
-const PRESETS: [(&str, &str); 5] = [
+const PRESETS: [(&str, &str); 6] = [
+    ("quick", include_str!("../../configs/quick.toml")),
     ("cartpole", include_str!("../../configs/cartpole.toml")),
     ("thesis-rgb", include_str!("../../configs/thesis-rgb.toml")),
     ("thesis-ss", include_str!("../../configs/thesis-ss.toml")),
     ("thesis-rgb-ss", include_str!("../../configs/thesis-rgb-ss.toml")),
     ("thesis-ss4", include_str!("../../configs/thesis-ss4.toml")),
 ];
+
+/// The preset `segdoom train` runs without --config or --preset.
+pub const DEFAULT_PRESET: &str = "quick";
 
 /// A training run: `segdoom train --config FILE.toml`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,11 +41,21 @@ pub struct TrainConfig {
     pub actor: ActorConfig,
     /// The learner's settings.
     pub learner: LearnerConfig,
+    /// ViZDoom runs: before training, play this many episodes with a random
+    /// policy into `baseline-random.csv`, the line `frags.png` compares
+    /// training with (0: no baseline).
+    pub baseline_episodes: u32,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { run: "train".into(), actors: 1, actor: ActorConfig::default(), learner: LearnerConfig::default() }
+        Self {
+            run: "train".into(),
+            actors: 1,
+            actor: ActorConfig::default(),
+            learner: LearnerConfig::default(),
+            baseline_episodes: 0,
+        }
     }
 }
 
@@ -95,8 +109,10 @@ pub struct TrainArgs {
     /// The run's config (TOML; see configs/).
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     config: Option<PathBuf>,
-    /// A built-in preset instead of --config: cartpole, thesis-rgb, thesis-ss,
-    /// thesis-rgb-ss, thesis-ss4 (the thesis runs need ../shared/maps).
+    /// A built-in preset instead of --config [default: quick]: quick (Map 1, SS,
+    /// 200k steps, ~45 min on 2 cores), cartpole, thesis-rgb,
+    /// thesis-ss, thesis-rgb-ss, thesis-ss4 (the ViZDoom presets read
+    /// ../shared/maps/segdoom relative to the working directory).
     #[arg(long)]
     preset: Option<String>,
     /// The run id [default: the config's].
@@ -116,14 +132,15 @@ pub struct TrainArgs {
     total_steps: Option<u64>,
 }
 
-fn load(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String)> {
-    let (name, text) = match (&args.config, &args.preset) {
+/// Reads a config file or a built-in preset (the default one without either).
+pub(crate) fn load_config(config: Option<&Path>, preset: Option<&str>) -> anyhow::Result<(TrainConfig, String)> {
+    let (name, text) = match (config, preset) {
         (Some(path), _) => {
             let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-            (path.clone(), text)
+            (path.to_path_buf(), text)
         }
         (None, preset) => {
-            let name = preset.as_deref().unwrap_or("cartpole");
+            let name = preset.unwrap_or(DEFAULT_PRESET);
             let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == name) else {
                 let names: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
                 bail!("no preset {name:?}: the presets are {}", names.join(", "));
@@ -131,7 +148,12 @@ fn load(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String)> {
             (PathBuf::from(format!("configs/{name}.toml")), (*text).to_string())
         }
     };
-    let mut config: TrainConfig = parse_toml(&name, &text)?;
+    let config: TrainConfig = parse_toml(&name, &text)?;
+    Ok((config, text))
+}
+
+fn load(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String)> {
+    let (mut config, text) = load_config(args.config.as_deref(), args.preset.as_deref())?;
     if let Some(run) = &args.run {
         config.run.clone_from(run);
     }
@@ -225,6 +247,38 @@ fn stop(actors: Vec<ActorChild>) {
     }
 }
 
+/// Plays `baseline_episodes` random-policy episodes into
+/// `run_dir/baseline-random.csv`, unless an earlier start already did.
+fn random_baseline(
+    config: &TrainConfig,
+    run_dir: &Path,
+    session: &zenoh::Session,
+    shutdown: &Shutdown,
+) -> anyhow::Result<()> {
+    let path = run_dir.join("baseline-random.csv");
+    let rows = std::fs::read_to_string(&path).map_or(0, |t| t.lines().count().saturating_sub(1));
+    if rows >= config.baseline_episodes as usize {
+        return Ok(());
+    }
+    let _ = std::fs::remove_file(&path);
+    tracing::info!(episodes = config.baseline_episodes, "playing the random-policy baseline first");
+    let mut actor = config.actor.clone();
+    actor.policy = segdoom_actor::acting::PolicyKind::Random;
+    actor.seed = actor.seed.wrapping_add(1_000_000);
+    let job = crate::eval_cmd::EvalJob {
+        actor,
+        checkpoint: None,
+        episodes: u64::from(config.baseline_episodes),
+        out: Some(&path),
+        progress: true,
+        record: None,
+    };
+    let eps = crate::eval_cmd::evaluate(&job, session, shutdown)?;
+    let frags = eps.iter().map(|e| f64::from(e.frags)).sum::<f64>() / eps.len().max(1) as f64;
+    tracing::info!(episodes = eps.len(), frags_per_episode = format!("{frags:.2}"), csv = %path.display(), "random policy");
+    Ok(())
+}
+
 /// Runs training to `total_steps` or Ctrl-C, leaving a checkpoint either way.
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let (config, _) = load(&args)?;
@@ -259,6 +313,10 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),
     );
+    let doom = matches!(config.actor.env, segdoom_actor::env::EnvConfig::Doom(_));
+    if doom && config.baseline_episodes > 0 {
+        random_baseline(&config, &run_dir, &session, &shutdown)?;
+    }
     let mut actors = Vec::new();
     for i in 0..config.actors {
         actors.push(spawn_actor(i, &config, &run_dir, &endpoint, &bar)?);
@@ -274,10 +332,19 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
                 run_dir: &run_dir,
                 resume: args.resume,
             };
+            let mut plotting: Option<Child> = None;
+            let every = u64::from(config.learner.checkpoint_every.max(1));
             segdoom_learner::service::run(job, &session, &learner_shutdown, &mut |p| {
                 bar.set_position(p.steps);
                 let reward = p.ep_rew_mean.map_or("-".into(), |r| format!("{r:.2}"));
                 bar.set_message(format!("v{} ep_rew_mean {reward}", p.version));
+                // Redraw frags.png now and then, never two at once.
+                let idle = plotting.as_mut().is_none_or(|c| !matches!(c.try_wait(), Ok(None)));
+                if doom && idle && p.updates.is_multiple_of(every) {
+                    plotting = crate::plot::spawn_frags(&run_dir)
+                        .inspect_err(|e| tracing::warn!(error = %e, "cannot draw frags.png"))
+                        .ok();
+                }
             })
         })
         .join()
@@ -286,6 +353,12 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     stop(actors);
     let progress = result.map_err(|_| anyhow::anyhow!("the learner thread panicked"))??;
     let _ = runtime.block_on(async { session.close().await });
+    if doom {
+        match crate::plot::frags(&run_dir) {
+            Ok(path) => tracing::info!(plot = %path.display(), "frags per episode against the random policy"),
+            Err(e) => tracing::warn!(error = %e, "cannot draw frags.png"),
+        }
+    }
     tracing::info!(
         steps = progress.steps,
         updates = progress.updates,

@@ -1,0 +1,355 @@
+//! The MCAP writer of episode logs.
+//!
+//! - one channel per key expression, topic = key, `protobuf` message encoding,
+//!   schema = the `segdoom.v1` `FileDescriptorSet` under the message's full name;
+//! - beside each capture channel, `<key>/rgb` (`foxglove.RawImage`, rgb8) and
+//!   `<key>/ss` (`foxglove.CompressedImage`, a palette PNG of the mask);
+//! - zstd chunks, each closed and flushed to the file once it holds
+//!   `chunk_bytes` (or when [`LogWriter::flush`] is called), so a `kill -9`
+//!   loses at most the open chunk;
+//! - files rotate after `rotate_bytes` or `rotate_episodes` finished episodes;
+//! - metadata `segdoom` (run, config, map, git revision, policy versions seen,
+//!   message counts) is written when a file is finished.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use prost::Message;
+use segdoom_proto::foxglove::{CompressedImage, RawImage};
+use segdoom_proto::google::protobuf::Timestamp;
+use segdoom_proto::v1::{CaptureFrame, EncodedFrame, PolicyWeights};
+
+use crate::topics::{image_topics, message_type};
+use crate::{Error, Result, palette};
+
+/// Which viewer image channels to add beside capture channels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Images {
+    /// RGB frames and coloured masks.
+    All,
+    /// Coloured masks only (the masks are small; RGB doubles a file).
+    Ss,
+    /// None: the protobuf channels alone.
+    None,
+}
+
+impl std::str::FromStr for Images {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "all" => Ok(Self::All),
+            "ss" => Ok(Self::Ss),
+            "none" => Ok(Self::None),
+            _ => Err(format!("{s:?}: use all, ss or none")),
+        }
+    }
+}
+
+/// How files are cut.
+#[derive(Debug, Clone)]
+pub struct WriterOptions {
+    /// Uncompressed bytes per chunk before it is closed and flushed.
+    pub chunk_bytes: u64,
+    /// Start a new file after this many bytes (uncompressed, of messages).
+    pub rotate_bytes: Option<u64>,
+    /// Start a new file after this many finished episodes.
+    pub rotate_episodes: Option<u64>,
+    /// Viewer image channels.
+    pub images: Images,
+    /// zstd level of chunks (1 keeps up with many actors; higher is smaller).
+    pub zstd_level: u32,
+    /// Metadata written into every file (run, config, map...).
+    pub metadata: BTreeMap<String, String>,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        Self {
+            chunk_bytes: 4 << 20,
+            rotate_bytes: Some(2 << 30),
+            rotate_episodes: None,
+            images: Images::All,
+            zstd_level: 1,
+            metadata: BTreeMap::new(),
+        }
+    }
+}
+
+/// Counts of what a writer wrote.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct WriteStats {
+    /// Messages written (bus messages, not image messages).
+    pub messages: u64,
+    /// Their payload bytes.
+    pub payload_bytes: u64,
+    /// Image messages added.
+    pub image_messages: u64,
+    /// Files finished.
+    pub files: Vec<PathBuf>,
+}
+
+struct OpenFile {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    schemas: HashMap<&'static str, u16>,
+    channels: HashMap<String, u16>,
+    sequence: u32,
+    bytes: u64,
+    unflushed: u64,
+    episodes: u64,
+    counts: BTreeMap<String, u64>,
+}
+
+/// Writes bus messages into rotating MCAP files `<dir>/<prefix>-NNNN.mcap`.
+pub struct LogWriter {
+    dir: PathBuf,
+    prefix: String,
+    options: WriterOptions,
+    open: Option<OpenFile>,
+    next_index: u32,
+    policy_versions: BTreeSet<u64>,
+    stats: WriteStats,
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
+    move |e| Error::Io { path: path.to_path_buf(), message: e.to_string() }
+}
+
+fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
+    move |e| Error::Io { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// The git revision segdoom was built from.
+pub const GIT_REVISION: &str = env!("SEGDOOM_GIT_REVISION");
+
+impl LogWriter {
+    /// A writer into `dir` (created if missing); no file opens until the first message.
+    pub fn create(dir: &Path, prefix: &str, options: WriterOptions) -> Result<Self> {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            prefix: prefix.to_string(),
+            options,
+            open: None,
+            next_index: 0,
+            policy_versions: BTreeSet::new(),
+            stats: WriteStats::default(),
+        })
+    }
+
+    /// What has been written so far.
+    pub fn stats(&self) -> &WriteStats {
+        &self.stats
+    }
+
+    /// The file being written, if one is open.
+    pub fn current_path(&self) -> Option<&Path> {
+        self.open.as_ref().map(|f| f.path.as_path())
+    }
+
+    fn open_file(&mut self) -> Result<&mut OpenFile> {
+        if self.open.is_none() {
+            let path = loop {
+                let p = self.dir.join(format!("{}-{:04}.mcap", self.prefix, self.next_index));
+                self.next_index += 1;
+                if !p.exists() {
+                    break p;
+                }
+            };
+            let file = File::create(&path).map_err(io_err(&path))?;
+            let writer = mcap::WriteOptions::new()
+                .compression(Some(mcap::Compression::Zstd))
+                .compression_level(self.options.zstd_level)
+                .chunk_size(None)
+                .profile("")
+                .library(format!("segdoom {} ({GIT_REVISION})", env!("CARGO_PKG_VERSION")))
+                .create(BufWriter::with_capacity(1 << 20, file))
+                .map_err(mcap_err(&path))?;
+            tracing::info!(file = %path.display(), "recording");
+            self.open = Some(OpenFile {
+                path,
+                writer,
+                schemas: HashMap::new(),
+                channels: HashMap::new(),
+                sequence: 0,
+                bytes: 0,
+                unflushed: 0,
+                episodes: 0,
+                counts: BTreeMap::new(),
+            });
+        }
+        self.open.as_mut().ok_or_else(|| Error::Bus("no open file".into()))
+    }
+
+    /// Writes one bus message published on `key` at `log_time_ns`.
+    /// Keys that carry no segdoom message are an error (the caller counts
+    /// and skips them); a capture frame that does not decode is still
+    /// written, without its image messages.
+    pub fn write(&mut self, key: &str, log_time_ns: u64, payload: &[u8]) -> Result<()> {
+        let kind = message_type(key).ok_or_else(|| Error::UnknownKey(key.to_string()))?;
+        let images = self.options.images;
+        let mut ended_episode = false;
+        let mut image_msgs: Vec<(String, &'static str, Vec<u8>)> = Vec::new();
+        match kind {
+            "segdoom.v1.CaptureFrame" => {
+                if let Ok(frame) = CaptureFrame::decode(payload) {
+                    ended_episode = frame.episode_end;
+                    self.policy_versions.insert(frame.policy_version);
+                    if images != Images::None {
+                        image_msgs = viewer_images(key, &frame, log_time_ns, images);
+                    }
+                }
+            }
+            "segdoom.v1.PolicyWeights" => {
+                if let Ok(w) = PolicyWeights::decode(payload) {
+                    self.policy_versions.insert(w.version);
+                }
+            }
+            _ => {}
+        }
+        let (chunk_bytes, rotate_bytes, rotate_episodes) =
+            (self.options.chunk_bytes, self.options.rotate_bytes, self.options.rotate_episodes);
+        let file = self.open_file()?;
+        let channel = channel_for(file, key, kind)?;
+        write_message(file, channel, log_time_ns, payload)?;
+        *file.counts.entry(kind.to_string()).or_default() += 1;
+        for (topic, schema, data) in &image_msgs {
+            let channel = channel_for(file, topic, schema)?;
+            write_message(file, channel, log_time_ns, data)?;
+        }
+        if ended_episode {
+            file.episodes += 1;
+        }
+        let flush = file.unflushed >= chunk_bytes;
+        let rotate =
+            rotate_bytes.is_some_and(|b| file.bytes >= b) || rotate_episodes.is_some_and(|n| file.episodes >= n);
+        self.stats.messages += 1;
+        self.stats.payload_bytes += payload.len() as u64;
+        self.stats.image_messages += image_msgs.len() as u64;
+        if rotate {
+            self.finish_file()?;
+        } else if flush {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Closes the open chunk and flushes it to the file.
+    pub fn flush(&mut self) -> Result<()> {
+        if let Some(f) = self.open.as_mut() {
+            f.writer.flush().map_err(mcap_err(&f.path))?;
+            f.unflushed = 0;
+        }
+        Ok(())
+    }
+
+    fn finish_file(&mut self) -> Result<()> {
+        let Some(mut f) = self.open.take() else { return Ok(()) };
+        let mut metadata = self.options.metadata.clone();
+        metadata.insert("git_revision".into(), GIT_REVISION.into());
+        metadata.insert(
+            "policy_versions".into(),
+            self.policy_versions.iter().map(u64::to_string).collect::<Vec<_>>().join(","),
+        );
+        metadata.insert("episodes_finished".into(), f.episodes.to_string());
+        for (kind, n) in &f.counts {
+            metadata.insert(format!("messages.{kind}"), n.to_string());
+        }
+        f.writer
+            .write_metadata(&mcap::records::Metadata { name: "segdoom".into(), metadata })
+            .map_err(mcap_err(&f.path))?;
+        f.writer.finish().map_err(mcap_err(&f.path))?;
+        tracing::info!(file = %f.path.display(), episodes = f.episodes, "finished");
+        self.stats.files.push(f.path);
+        Ok(())
+    }
+
+    /// Finishes the open file (summary, metadata, footer) and returns the stats.
+    pub fn finish(mut self) -> Result<WriteStats> {
+        self.finish_file()?;
+        Ok(std::mem::take(&mut self.stats))
+    }
+}
+
+fn channel_for(file: &mut OpenFile, topic: &str, kind: &'static str) -> Result<u16> {
+    if let Some(&id) = file.channels.get(topic) {
+        return Ok(id);
+    }
+    let schema = match file.schemas.get(kind) {
+        Some(&id) => id,
+        None => {
+            let data = match kind {
+                "foxglove.RawImage" => segdoom_proto::FOXGLOVE_RAW_IMAGE_DESCRIPTOR_SET,
+                "foxglove.CompressedImage" => segdoom_proto::FOXGLOVE_COMPRESSED_IMAGE_DESCRIPTOR_SET,
+                _ => segdoom_proto::FILE_DESCRIPTOR_SET,
+            };
+            let id = file.writer.add_schema(kind, "protobuf", data).map_err(mcap_err(&file.path))?;
+            file.schemas.insert(kind, id);
+            id
+        }
+    };
+    let id = file.writer.add_channel(schema, topic, "protobuf", &BTreeMap::new()).map_err(mcap_err(&file.path))?;
+    file.channels.insert(topic.to_string(), id);
+    Ok(id)
+}
+
+fn write_message(file: &mut OpenFile, channel: u16, log_time: u64, data: &[u8]) -> Result<()> {
+    let header =
+        mcap::records::MessageHeader { channel_id: channel, sequence: file.sequence, log_time, publish_time: log_time };
+    file.sequence = file.sequence.wrapping_add(1);
+    file.writer.write_to_known_channel(&header, data).map_err(mcap_err(&file.path))?;
+    file.bytes += data.len() as u64;
+    file.unflushed += data.len() as u64;
+    Ok(())
+}
+
+fn timestamp(ns: u64) -> Timestamp {
+    Timestamp { seconds: (ns / 1_000_000_000) as i64, nanos: (ns % 1_000_000_000) as i32 }
+}
+
+/// Decodes one frame of a capture (RGB or mask) into its raw bytes.
+pub fn decode_frame(frame: &EncodedFrame) -> Result<Vec<u8>> {
+    let err = |e: segdoom_codec::CodecError| Error::Codec(e.to_string());
+    let n = segdoom_codec::checked_frame_bytes(frame.height, frame.width, frame.channels).map_err(err)?;
+    let mut out = vec![0; n];
+    segdoom_codec::decode_frame(frame, &mut out).map_err(err)?;
+    Ok(out)
+}
+
+fn viewer_images(
+    key: &str,
+    frame: &CaptureFrame,
+    log_time: u64,
+    images: Images,
+) -> Vec<(String, &'static str, Vec<u8>)> {
+    let (rgb_topic, ss_topic) = image_topics(key);
+    let mut out = Vec::new();
+    let frame_id = format!("env{}", frame.env_index);
+    if images == Images::All
+        && let Some(rgb) = &frame.rgb
+        && let Ok(bytes) = decode_frame(rgb)
+    {
+        let msg = RawImage {
+            timestamp: Some(timestamp(log_time)),
+            frame_id: frame_id.clone(),
+            width: rgb.width,
+            height: rgb.height,
+            encoding: "rgb8".into(),
+            step: rgb.width * 3,
+            data: bytes.into(),
+        };
+        out.push((rgb_topic, "foxglove.RawImage", msg.encode_to_vec()));
+    }
+    if let Some(ss) = &frame.ss
+        && let Ok(mask) = decode_frame(ss)
+        && let Ok(png) = palette::mask_png(&mask, ss.width, ss.height)
+    {
+        let msg =
+            CompressedImage { timestamp: Some(timestamp(log_time)), frame_id, data: png.into(), format: "png".into() };
+        out.push((ss_topic, "foxglove.CompressedImage", msg.encode_to_vec()));
+    }
+    out
+}

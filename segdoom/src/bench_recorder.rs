@@ -1,0 +1,303 @@
+//! `segdoom bench recorder`: bytes per recorded agent step against the
+//! thesis' `.npz` recordings of the same frames (`np.savez_compressed`, made
+//! in the same run), and the recorder's throughput against what 8 actors
+//! capturing at full speed publish.
+
+use std::path::Path;
+use std::process::Command;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use prost::Message;
+use segdoom_actor::acting::PolicyKind;
+use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
+use segdoom_actor::service::ActorConfig;
+use segdoom_common::bus::BusArgs;
+use segdoom_common::shutdown::Shutdown;
+use segdoom_eplog::write::{Images, LogWriter, WriterOptions, decode_frame};
+use segdoom_proto::v1::CaptureFrame;
+use serde::Serialize;
+use zenoh::Wait;
+
+const NPZ_SIZE: &str = include_str!("../../python/bench/npz_size.py");
+
+/// `segdoom bench recorder` arguments.
+#[derive(Debug, clap::Args)]
+pub struct RecorderBenchArgs {
+    /// The game [default WAD: the thesis Map 1 at ../shared/maps/segdoom].
+    #[command(flatten)]
+    game: crate::game_args::GameArgs,
+    /// Environments of the capturing actor.
+    #[arg(long, default_value_t = 2)]
+    envs: u32,
+    /// Steps per environment to capture.
+    #[arg(long, default_value_t = 500)]
+    steps: u64,
+    /// Simulated actors publishing those frames at once to the recorder.
+    #[arg(long, default_value_t = 8)]
+    actors: u32,
+    /// Print JSON instead of tables.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct SizeRow {
+    content: &'static str,
+    segdoom_bytes_per_step: f64,
+    npz_bytes_per_step: f64,
+    ratio: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ThroughputRow {
+    images: &'static str,
+    /// The writer alone on captured frames in memory (one core, no bus).
+    writer_messages_per_second: f64,
+    /// The recorder on the bus with the publishers on the same 2 cores.
+    messages_per_second: f64,
+    megabytes_per_second: f64,
+    demand_messages_per_second: f64,
+    keeps_up: bool,
+}
+
+fn open(a: BusArgs) -> anyhow::Result<zenoh::Session> {
+    zenoh::open(a.zenoh_config()?).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))
+}
+
+/// Captures `steps` per env of random play; returns the frames and the
+/// actor's steps/s while capturing.
+fn capture(args: &RecorderBenchArgs) -> anyhow::Result<(Vec<Vec<u8>>, f64)> {
+    let ep = format!("tcp/127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port());
+    let sink = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
+    let actor_session = open(BusArgs::loopback(vec![], vec![ep]))?;
+    let frames: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
+    let f = frames.clone();
+    let _sub = sink
+        .declare_subscriber("segdoom/bench-recorder/capture/**")
+        .callback(move |s| {
+            f.lock().unwrap_or_else(std::sync::PoisonError::into_inner).push(s.payload().to_bytes().into_owned())
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    std::thread::sleep(Duration::from_millis(500));
+    let maps = Path::new("../shared/maps/segdoom/bots_deathmatch_map1.wad");
+    let game = args.game.config(maps.is_file().then(|| maps.to_path_buf()));
+    let config = ActorConfig {
+        run: "bench-recorder".into(),
+        id: Some("cap".into()),
+        envs: args.envs,
+        policy: PolicyKind::Random,
+        capture: true,
+        env: EnvConfig::Doom(DoomEnvConfig { game, ..DoomEnvConfig::default() }),
+        ..ActorConfig::default()
+    };
+    let (_t, shutdown) = Shutdown::new();
+    let report = segdoom_actor::service::run(&config, &actor_session, Some(args.steps), &shutdown)?;
+    std::thread::sleep(Duration::from_millis(500));
+    let _ = actor_session.close().wait();
+    let frames = std::mem::take(&mut *frames.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
+    if frames.len() as u64 != report.steps {
+        bail!("captured {} of {} steps", frames.len(), report.steps);
+    }
+    Ok((frames, report.steps_per_second()))
+}
+
+/// The file size of `frames` written as a log, and the writer's messages/s
+/// on its own (no bus).
+fn mcap_bytes(frames: &[Vec<u8>], images: Images, strip_rgb: bool, dir: &Path) -> anyhow::Result<(u64, f64)> {
+    let options = WriterOptions { images, rotate_bytes: None, ..WriterOptions::default() };
+    let frames: Vec<Vec<u8>> = if strip_rgb {
+        frames
+            .iter()
+            .map(|b| {
+                let mut f = CaptureFrame::decode(b.as_slice())?;
+                f.rgb = None;
+                Ok(f.encode_to_vec())
+            })
+            .collect::<anyhow::Result<_>>()?
+    } else {
+        frames.to_vec()
+    };
+    let started = Instant::now();
+    let mut w = LogWriter::create(dir, "size", options)?;
+    for (i, data) in frames.iter().enumerate() {
+        w.write("segdoom/bench-recorder/capture/cap", i as u64, data)?;
+    }
+    let stats = w.finish()?;
+    let rate = frames.len() as f64 / started.elapsed().as_secs_f64().max(1e-9);
+    let path = stats.files.first().context("no file")?;
+    let n = std::fs::metadata(path)?.len();
+    std::fs::remove_file(path)?;
+    Ok((n, rate))
+}
+
+fn npz_sizes(frames: &[Vec<u8>], dir: &Path) -> anyhow::Result<(u64, u64)> {
+    let (mut masks, mut rgb, mut steps) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut h, mut w) = (0, 0);
+    for bytes in frames {
+        let f = CaptureFrame::decode(bytes.as_slice())?;
+        let (Some(r), Some(s)) = (&f.rgb, &f.ss) else { bail!("a capture frame without RGB or mask") };
+        (h, w) = (s.height, s.width);
+        masks.extend(decode_frame(s)?);
+        rgb.extend(decode_frame(r)?);
+        let v = f.game_variables.unwrap_or_default();
+        let ammo = v.selected_weapon_ammo;
+        for x in [f.action as f32, f.reward, v.position_x, v.position_y, v.angle, v.health, ammo, v.frags] {
+            steps.extend(x.to_le_bytes());
+        }
+    }
+    std::fs::write(dir.join("masks.u8"), masks)?;
+    std::fs::write(dir.join("rgb.u8"), rgb)?;
+    std::fs::write(dir.join("steps.f32"), steps)?;
+    std::fs::write(
+        dir.join("shape.json"),
+        serde_json::json!({"n": frames.len(), "height": h, "width": w}).to_string(),
+    )?;
+    std::fs::write(dir.join("npz_size.py"), NPZ_SIZE)?;
+    let out = Command::new(env!("SEGDOOM_PYTHON_EXE")).arg(dir.join("npz_size.py")).arg(dir).output()?;
+    if !out.status.success() {
+        bail!("the npz baseline failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("npz baseline output")?;
+    Ok((v["ss_bytes"].as_u64().context("ss_bytes")?, v["rgb_ss_bytes"].as_u64().context("rgb_ss_bytes")?))
+}
+
+/// `actors` publishers send every frame at full speed to one recorder.
+fn throughput(frames: &[Vec<u8>], actors: u32, images: Images, dir: &Path) -> anyhow::Result<(f64, f64)> {
+    let ep = format!("tcp/127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port());
+    let rec_session = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
+    let options = WriterOptions { images, rotate_bytes: None, ..WriterOptions::default() };
+    let writer = LogWriter::create(dir, "throughput", options)?;
+    let total = frames.len() as u64 * u64::from(actors);
+    let (_t, shutdown) = Shutdown::new();
+    let publishers: Vec<zenoh::Session> =
+        (0..actors).map(|_| open(BusArgs::loopback(vec![], vec![ep.clone()]))).collect::<anyhow::Result<_>>()?;
+    let report = std::thread::scope(|s| {
+        let rec = s.spawn(|| {
+            segdoom_eplog::recorder::record(
+                &rec_session,
+                "segdoom/bench-recorder/**",
+                writer,
+                &shutdown,
+                Duration::from_secs(1),
+                Some(total),
+            )
+        });
+        std::thread::sleep(Duration::from_millis(1000));
+        for (i, session) in publishers.iter().enumerate() {
+            s.spawn(move || -> anyhow::Result<()> {
+                let p = session
+                    .declare_publisher(format!("segdoom/bench-recorder/capture/actor-{i}"))
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                for f in frames {
+                    p.put(f.clone()).wait().map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+                }
+                Ok(())
+            });
+        }
+        rec.join()
+    });
+    let report = report.map_err(|_| anyhow::anyhow!("the recorder thread panicked"))??;
+    for p in publishers {
+        let _ = p.close().wait();
+    }
+    for f in &report.written.files {
+        let _ = std::fs::remove_file(f);
+    }
+    if report.written.messages < total {
+        bail!("the recorder got {} of {total} messages", report.written.messages);
+    }
+    Ok((report.messages_per_second(), report.megabytes_per_second()))
+}
+
+/// Runs the benchmark.
+pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    tracing::info!(envs = args.envs, steps = args.steps, "capturing a real deathmatch");
+    let started = Instant::now();
+    let (frames, actor_rate) = capture(&args)?;
+    tracing::info!(frames = frames.len(), seconds = format!("{:.1}", started.elapsed().as_secs_f64()), "captured");
+    let n = frames.len() as f64;
+    let (npz_ss, npz_rgb_ss) = npz_sizes(&frames, dir.path())?;
+    let (ss, _) = mcap_bytes(&frames, Images::None, true, dir.path())?;
+    let (rgb_ss, alone_none) = mcap_bytes(&frames, Images::None, false, dir.path())?;
+    let (viewer, alone_all) = mcap_bytes(&frames, Images::All, false, dir.path())?;
+    let (_, alone_ss) = mcap_bytes(&frames, Images::Ss, false, dir.path())?;
+    let alone = |name: &str| match name {
+        "all" => alone_all,
+        "ss" => alone_ss,
+        _ => alone_none,
+    };
+    let sizes = vec![
+        SizeRow {
+            content: "SS capture (no viewer images)",
+            segdoom_bytes_per_step: ss as f64 / n,
+            npz_bytes_per_step: npz_ss as f64 / n,
+            ratio: ss as f64 / npz_ss as f64,
+        },
+        SizeRow {
+            content: "RGB+SS capture (no viewer images)",
+            segdoom_bytes_per_step: rgb_ss as f64 / n,
+            npz_bytes_per_step: npz_rgb_ss as f64 / n,
+            ratio: rgb_ss as f64 / npz_rgb_ss as f64,
+        },
+        SizeRow {
+            content: "RGB+SS capture + Foxglove images",
+            segdoom_bytes_per_step: viewer as f64 / n,
+            npz_bytes_per_step: npz_rgb_ss as f64 / n,
+            ratio: viewer as f64 / npz_rgb_ss as f64,
+        },
+    ];
+    // What 8 actors like the one above publish, each at its full speed.
+    let demand = actor_rate * f64::from(args.actors);
+    let mut rows = Vec::new();
+    for (name, images) in [("all", Images::All), ("ss", Images::Ss), ("none", Images::None)] {
+        tracing::info!(actors = args.actors, images = name, "recorder throughput");
+        let (mps, mbps) = throughput(&frames, args.actors, images, dir.path())?;
+        rows.push(ThroughputRow {
+            images: name,
+            writer_messages_per_second: alone(name),
+            messages_per_second: mps,
+            megabytes_per_second: mbps,
+            demand_messages_per_second: demand,
+            keeps_up: alone(name) >= demand,
+        });
+    }
+    if args.json {
+        let doc = serde_json::json!({ "steps": frames.len(), "actor_capture_steps_per_second": actor_rate,
+            "sizes": sizes, "throughput": rows });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+        return Ok(());
+    }
+    println!(
+        "{} captured steps ({} envs, random policy); the actor captured at {actor_rate:.0} steps/s",
+        frames.len(),
+        args.envs
+    );
+    println!();
+    println!("{:<36} {:>14} {:>16} {:>8}", "bytes per agent step", "segdoom MCAP", "thesis .npz", "ratio");
+    for r in &sizes {
+        println!(
+            "{:<36} {:>14.0} {:>16.0} {:>7.2}x",
+            r.content, r.segdoom_bytes_per_step, r.npz_bytes_per_step, r.ratio
+        );
+    }
+    println!();
+    println!("demand: {} actors x {actor_rate:.0} steps/s = {demand:.0} capture messages/s", args.actors);
+    println!(
+        "{:<8} {:>18} {:>22} {:>12} {:>10}",
+        "images", "writer alone msg/s", "bus, 8 publishers msg/s", "bus MB/s", "keeps up"
+    );
+    for r in &rows {
+        println!(
+            "{:<8} {:>18.0} {:>22.0} {:>12.1} {:>10}",
+            r.images, r.writer_messages_per_second, r.messages_per_second, r.megabytes_per_second, r.keeps_up
+        );
+    }
+    println!("(keeps up: the writer alone against the demand; on the bus the 8 publishers share the same 2 cores)");
+    Ok(())
+}

@@ -1,0 +1,306 @@
+//! Episode logs end to end: a real Map 1 deathmatch captured by a real actor,
+//! recorded by `segdoom recorder` over loopback zenoh, then read back by the
+//! Python `mcap` package (with the schemas in the file), and used by every
+//! `segdoom replay` job.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use segdoom_eplog::read::LogFile;
+use segdoom_proto::v1::EpisodeSummary;
+use zenoh::Wait;
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_segdoom"));
+    c.env_clear();
+    c
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn free_endpoint() -> String {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn maps() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom").canonicalize().unwrap()
+}
+
+/// (key, payload) pairs a subscriber saw.
+type Received = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
+
+const STEPS: u64 = 150;
+/// 280 tics at frame skip 4: 70 agent steps per episode, so 150 steps per
+/// env finish two whole episodes.
+const TIMEOUT: u32 = 280;
+
+fn actor_config(dir: &Path) -> PathBuf {
+    let m = maps();
+    let body = format!(
+        "run = \"eplog\"\nid = \"cap\"\nenvs = 2\npolicy = \"random\"\ncapture = true\n\n[env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\n\
+         [env.game]\nwad = \"{}\"\nbots_cfg = \"{}\"\nepisode_timeout = {TIMEOUT}\n",
+        m.join("bots_deathmatch_map1.wad").display(),
+        m.join("bots.cfg").display()
+    );
+    let path = dir.join("actor.toml");
+    std::fs::write(&path, body).unwrap();
+    path
+}
+
+/// Records one short capture session; returns the MCAP file.
+fn record(dir: &Path) -> PathBuf {
+    let config = actor_config(dir);
+    let ep = free_endpoint();
+    let logs = dir.join("logs");
+    let mut recorder = bin()
+        .args(["recorder", "--run", "eplog", "--out", logs.to_str().unwrap(), "--config", config.to_str().unwrap()])
+        .args(["--listen", &ep, "--no-multicast-scouting"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let out = bin()
+        .args(["actor", "--config", config.to_str().unwrap(), "--steps", &STEPS.to_string()])
+        .args(["--connect", &ep, "--no-multicast-scouting"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "actor: {}", text(&out));
+    std::thread::sleep(Duration::from_millis(1000));
+    Command::new("kill").args(["-TERM", &recorder.id().to_string()]).status().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while recorder.try_wait().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "the recorder did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let out = recorder.wait_with_output().unwrap();
+    assert!(out.status.success(), "recorder: {}", text(&out));
+    let files: Vec<PathBuf> = std::fs::read_dir(&logs).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    files[0].clone()
+}
+
+fn python_reads(file: &Path) -> serde_json::Value {
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../python/checks/mcap_interop.py");
+    let out = Command::new(env!("SEGDOOM_PYTHON_EXE")).arg(script).arg(file).output().unwrap();
+    assert!(out.status.success(), "python mcap reader: {}", text(&out));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn a_recorded_deathmatch_reads_back_everywhere() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = record(dir.path());
+    let file_s = file.to_str().unwrap();
+
+    // Other tools read it, with the schemas stored in the file.
+    let py = python_reads(&file);
+    assert_eq!(py["counts"]["segdoom.v1.CaptureFrame"], 2 * STEPS, "{}", py["counts"]);
+    assert_eq!(py["counts"]["foxglove.RawImage"], 2 * STEPS);
+    assert_eq!(py["counts"]["foxglove.CompressedImage"], 2 * STEPS);
+    assert!(py["counts"]["segdoom.v1.EpisodeSummary"].as_u64().unwrap() >= 4, "{}", py["counts"]);
+    let rgb = &py["images"]["segdoom/eplog/capture/cap/rgb"];
+    assert_eq!((rgb[0].as_u64(), rgb[1].as_u64(), rgb[2].as_str()), (Some(256), Some(144), Some("rgb8")), "{rgb}");
+    assert_eq!(py["images"]["segdoom/eplog/capture/cap/ss"][0], "png");
+    let meta = &py["metadata"]["segdoom"];
+    assert_eq!(meta["run"], "eplog");
+    assert!(meta["map"].as_str().unwrap().ends_with("bots_deathmatch_map1.wad"), "{meta}");
+    assert!(meta["config"].as_str().unwrap().contains("capture = true"));
+
+    // replay stats agrees with what the actor summarised.
+    let out = bin().args(["replay", "stats", "--json", file_s]).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let log = LogFile::open(&file).unwrap();
+    assert!(log.truncated.is_none());
+    let summaries: BTreeMap<(String, u64, u64), EpisodeSummary> = log
+        .of_type("segdoom.v1.EpisodeSummary")
+        .map(|m| m.decode::<EpisodeSummary>().unwrap())
+        .map(|s| ((s.actor_id.clone(), u64::from(s.env_index), s.episode), s))
+        .collect();
+    let mut compared = 0;
+    for e in stats["episodes"].as_array().unwrap().iter().filter(|e| e["complete"] == true) {
+        let key =
+            (e["actor"].as_str().unwrap().to_string(), e["env"].as_u64().unwrap(), e["episode"].as_u64().unwrap());
+        let s = summaries.get(&key).unwrap_or_else(|| panic!("no summary for {key:?}"));
+        let f = |k: &str| e[k].as_f64().unwrap();
+        assert_eq!(f("frags"), f64::from(s.frags), "{key:?}");
+        assert_eq!(f("deaths"), f64::from(s.deaths), "{key:?}");
+        assert_eq!(f("damage"), f64::from(s.damage), "{key:?}");
+        assert_eq!(e["length"].as_u64().unwrap(), u64::from(s.length), "{key:?}");
+        assert!((f("total_reward") - f64::from(s.total_reward)).abs() < 1e-3, "{key:?}");
+        let shotgun = s.weapons.iter().filter(|w| w.weapon == 3).map(|w| f64::from(w.share)).sum::<f64>();
+        assert!((f("shotgun_share") - shotgun).abs() < 1e-6, "{key:?}");
+        // The actor's clock of a first episode starts when its engine does,
+        // before stepping begins; the recording's starts at the first frame.
+        if key.2 > 0 {
+            let ratio = f("steps_per_second") / f64::from(s.steps_per_second);
+            assert!((ratio - 1.0).abs() < 0.25, "{key:?}: {} vs {}", f("steps_per_second"), s.steps_per_second);
+        }
+        assert!(f("steps_per_second") > 0.0);
+        compared += 1;
+    }
+    assert_eq!(compared, 4, "two whole episodes per env");
+
+    // heatmap: a PNG of the map, with positions on it.
+    let png = dir.path().join("heat.png");
+    let out =
+        bin().args(["replay", "heatmap", file_s, "--width", "640", "--out", png.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png).unwrap()));
+    let info = decoder.read_info().unwrap().info().clone();
+    assert_eq!(info.width, 640);
+    assert!(info.height > 100);
+
+    // video: one GIF frame per step of the episode.
+    let gif_path = dir.path().join("ep.gif");
+    let out = bin()
+        .args(["replay", "video", file_s, "--env", "1", "--episode", "0", "--out", gif_path.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let mut d = gif::DecodeOptions::new().read_info(std::fs::File::open(&gif_path).unwrap()).unwrap();
+    let mut frames = 0;
+    while let Some(f) = d.read_next_frame().unwrap() {
+        assert_eq!((f.width, f.height), (512, 144));
+        frames += 1;
+    }
+    let len = summaries[&("cap".to_string(), 1, 0)].length;
+    assert_eq!(frames, len);
+
+    // dataset: the RGB + mask pairs, readable as a log.
+    let ds = dir.path().join("data.mcap");
+    let out =
+        bin().args(["replay", "dataset", file_s, "--every", "3", "--out", ds.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let data = LogFile::open(&ds).unwrap();
+    assert_eq!(data.of_type("segdoom.v1.CaptureFrame").count() as u64, (2 * STEPS).div_ceil(3));
+    assert_eq!(data.messages.len(), data.of_type("segdoom.v1.CaptureFrame").count());
+
+    // publish: the same messages come back on the bus, under their keys.
+    let ep = free_endpoint();
+    let config = segdoom_common::bus::BusArgs::loopback(vec![ep.clone()], vec![]).zenoh_config().unwrap();
+    let session = zenoh::open(config).wait().unwrap();
+    let got: Received = Arc::default();
+    let g = got.clone();
+    let _sub = session
+        .declare_subscriber("segdoom/eplog/**")
+        .callback(move |s| g.lock().unwrap().push((s.key_expr().to_string(), s.payload().to_bytes().into_owned())))
+        .wait()
+        .unwrap();
+    let out = bin()
+        .args(["replay", "publish", file_s, "--speed", "0", "--connect", &ep, "--no-multicast-scouting"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    std::thread::sleep(Duration::from_millis(500));
+    let expected: Vec<(String, Vec<u8>)> = log
+        .messages
+        .iter()
+        .filter(|m| m.message_type.starts_with("segdoom."))
+        .map(|m| (m.topic.clone(), m.data.clone()))
+        .collect();
+    let got = got.lock().unwrap().clone();
+    assert_eq!(got.len(), expected.len());
+    assert!(got == expected, "replayed messages differ from the recording");
+    drop(_sub);
+    let _ = session.close().wait();
+
+    // A file cut off mid-chunk reads up to its last complete chunk.
+    let bytes = std::fs::read(&file).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 6 / 10]).unwrap();
+    let partial = LogFile::open(&cut).unwrap();
+    assert!(partial.truncated.is_some());
+    assert!(!partial.messages.is_empty() && partial.messages.len() < log.messages.len());
+    assert!(log.messages.iter().zip(&partial.messages).all(|(a, b)| a.data == b.data), "a prefix of the messages");
+    let out = bin().args(["replay", "stats", cut.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(text(&out).contains("ends early"), "{}", text(&out));
+}
+
+#[test]
+fn bad_files_get_errors_that_name_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"this is not an mcap file at all").unwrap();
+    let out = bin().args(["replay", "stats", junk.to_str().unwrap()]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(text(&out).contains("junk.mcap") && text(&out).contains("not an MCAP file"), "{}", text(&out));
+
+    // Valid MCAP, but not ours: a schema segdoom does not know, and a
+    // channel without a schema.
+    for (name, schema) in [("foreign.mcap", Some("acme.Telemetry")), ("schemaless.mcap", None)] {
+        let path = dir.path().join(name);
+        {
+            let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&path).unwrap())).unwrap();
+            let schema_id = match schema {
+                Some(s) => w.add_schema(s, "protobuf", b"").unwrap(),
+                None => 0,
+            };
+            let ch = w.add_channel(schema_id, "segdoom/x/stats/a", "protobuf", &BTreeMap::new()).unwrap();
+            let header = mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: 1, publish_time: 1 };
+            w.write_to_known_channel(&header, b"\x08\x01").unwrap();
+            w.finish().unwrap();
+        }
+        let out = bin().args(["replay", "stats", path.to_str().unwrap()]).output().unwrap();
+        assert!(!out.status.success(), "{name}");
+        let t = text(&out);
+        assert!(t.contains(name), "{t}");
+        let why = if schema.is_some() { "no segdoom message type" } else { "has no schema" };
+        assert!(t.contains(why), "{t}");
+    }
+
+    // A missing file.
+    let out = bin().args(["replay", "stats", "/nonexistent/run.mcap"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(text(&out).contains("/nonexistent/run.mcap"), "{}", text(&out));
+}
+
+/// `segdoom eval` plays whole episodes, reports their frags, and records
+/// them when asked ("capture while evaluating").
+#[test]
+fn eval_scores_and_records_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = maps();
+    let config = dir.path().join("train.toml");
+    let body = format!(
+        "run = \"evaltest\"\n[actor]\nenvs = 2\n[actor.env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\
+         [actor.env.game]\nwad = \"{}\"\nbots_cfg = \"{}\"\nepisode_timeout = 140\n",
+        m.join("bots_deathmatch_map1.wad").display(),
+        m.join("bots.cfg").display()
+    );
+    std::fs::write(&config, body).unwrap();
+    let logs = dir.path().join("logs");
+    let csv = dir.path().join("eval.csv");
+    let out = bin()
+        .args(["eval", "--config", config.to_str().unwrap(), "--random", "--episodes", "3", "--json"])
+        .args(["--record", logs.to_str().unwrap(), "--out", csv.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["episodes"], 3);
+    assert!(s["frags_mean"].as_f64().unwrap() >= 0.0 && s["deaths_mean"].as_f64().is_some(), "{s}");
+    assert_eq!(std::fs::read_to_string(&csv).unwrap().lines().count(), 4, "a header and 3 episodes");
+    let files: Vec<PathBuf> = std::fs::read_dir(&logs).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 1);
+    let log = LogFile::open(&files[0]).unwrap();
+    let ends = log
+        .of_type("segdoom.v1.CaptureFrame")
+        .filter(|m| m.decode::<segdoom_proto::v1::CaptureFrame>().unwrap().episode_end)
+        .count();
+    assert!(ends >= 3, "{ends} episode ends recorded");
+
+    // Without --random or --checkpoint it says what is missing.
+    let out = bin().args(["eval", "--config", config.to_str().unwrap()]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(text(&out).contains("--checkpoint RUN_DIR") && text(&out).contains("--random"), "{}", text(&out));
+}
