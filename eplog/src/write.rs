@@ -59,6 +59,10 @@ pub struct WriterOptions {
     pub rotate_episodes: Option<u64>,
     /// Viewer image channels.
     pub images: Images,
+    /// Viewer images for every n-th step of an episode only (1: every step).
+    /// The images cost most of the recorder's time; the protobuf channels
+    /// always hold every step.
+    pub image_every: u32,
     /// zstd level of chunks (1 keeps up with many actors; higher is smaller).
     pub zstd_level: u32,
     /// Metadata written into every file (run, config, map...).
@@ -72,6 +76,7 @@ impl Default for WriterOptions {
             rotate_bytes: Some(2 << 30),
             rotate_episodes: None,
             images: Images::All,
+            image_every: 1,
             zstd_level: 1,
             metadata: BTreeMap::new(),
         }
@@ -198,7 +203,7 @@ impl LogWriter {
                 if let Ok(frame) = CaptureFrame::decode(payload) {
                     ended_episode = frame.episode_end;
                     self.policy_versions.insert(frame.policy_version);
-                    if images != Images::None {
+                    if images != Images::None && frame.step.is_multiple_of(self.options.image_every.max(1)) {
                         image_msgs = viewer_images(key, &frame, log_time_ns, images);
                     }
                 }
@@ -352,4 +357,45 @@ fn viewer_images(
         out.push((ss_topic, "foxglove.CompressedImage", msg.encode_to_vec()));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use segdoom_codec::{ImageCodec, MaskCodec, MaskShape, encode_image, encode_mask};
+
+    use super::*;
+    use crate::read::LogFile;
+
+    fn frame(step: u32) -> Vec<u8> {
+        let mask = [0u8, 1, 11, 12, 1, 0];
+        CaptureFrame {
+            step,
+            episode_end: step == 7,
+            rgb: Some(encode_image(ImageCodec::Lz4, &[7u8; 18], 2, 3, 3).unwrap()),
+            ss: Some(encode_mask(MaskCodec::DEFAULT, &mask, MaskShape::new(2, 3), 13).unwrap()),
+            ..CaptureFrame::default()
+        }
+        .encode_to_vec()
+    }
+
+    #[test]
+    fn image_channels_follow_image_every_and_rotation_cuts_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let options = WriterOptions { image_every: 4, rotate_episodes: Some(1), ..WriterOptions::default() };
+        let mut w = LogWriter::create(dir.path(), "t", options).unwrap();
+        for step in 0..8 {
+            w.write("segdoom/r/capture/a", u64::from(step), &frame(step)).unwrap();
+        }
+        // The episode ended at step 7: that file is finished, the next one opens on demand.
+        assert!(w.current_path().is_none());
+        w.write("segdoom/r/capture/a", 9, &frame(0)).unwrap();
+        assert!(matches!(w.write("segdoom/r/nothing", 10, b""), Err(Error::UnknownKey(_))));
+        let stats = w.finish().unwrap();
+        assert_eq!(stats.files.len(), 2);
+        let first = LogFile::open(&stats.files[0]).unwrap();
+        assert_eq!(first.of_type("segdoom.v1.CaptureFrame").count(), 8);
+        assert_eq!(first.of_type("foxglove.RawImage").count(), 2, "steps 0 and 4");
+        assert_eq!(first.of_type("foxglove.CompressedImage").count(), 2);
+        assert_eq!(first.metadata.get("episodes_finished").map(String::as_str), Some("1"));
+    }
 }

@@ -106,8 +106,13 @@ fn capture(args: &RecorderBenchArgs) -> anyhow::Result<(Vec<Vec<u8>>, f64)> {
 
 /// The file size of `frames` written as a log, and the writer's messages/s
 /// on its own (no bus).
-fn mcap_bytes(frames: &[Vec<u8>], images: Images, strip_rgb: bool, dir: &Path) -> anyhow::Result<(u64, f64)> {
-    let options = WriterOptions { images, rotate_bytes: None, ..WriterOptions::default() };
+fn mcap_bytes(
+    frames: &[Vec<u8>],
+    (images, image_every): (Images, u32),
+    strip_rgb: bool,
+    dir: &Path,
+) -> anyhow::Result<(u64, f64)> {
+    let options = WriterOptions { images, image_every, rotate_bytes: None, ..WriterOptions::default() };
     let frames: Vec<Vec<u8>> = if strip_rgb {
         frames
             .iter()
@@ -165,10 +170,15 @@ fn npz_sizes(frames: &[Vec<u8>], dir: &Path) -> anyhow::Result<(u64, u64)> {
 }
 
 /// `actors` publishers send every frame at full speed to one recorder.
-fn throughput(frames: &[Vec<u8>], actors: u32, images: Images, dir: &Path) -> anyhow::Result<(f64, f64)> {
+fn throughput(
+    frames: &[Vec<u8>],
+    actors: u32,
+    (images, image_every): (Images, u32),
+    dir: &Path,
+) -> anyhow::Result<(f64, f64)> {
     let ep = format!("tcp/127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port());
     let rec_session = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
-    let options = WriterOptions { images, rotate_bytes: None, ..WriterOptions::default() };
+    let options = WriterOptions { images, image_every, rotate_bytes: None, ..WriterOptions::default() };
     let writer = LogWriter::create(dir, "throughput", options)?;
     let total = frames.len() as u64 * u64::from(actors);
     let (_t, shutdown) = Shutdown::new();
@@ -223,12 +233,14 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     tracing::info!(frames = frames.len(), seconds = format!("{:.1}", started.elapsed().as_secs_f64()), "captured");
     let n = frames.len() as f64;
     let (npz_ss, npz_rgb_ss) = npz_sizes(&frames, dir.path())?;
-    let (ss, _) = mcap_bytes(&frames, Images::None, true, dir.path())?;
-    let (rgb_ss, alone_none) = mcap_bytes(&frames, Images::None, false, dir.path())?;
-    let (viewer, alone_all) = mcap_bytes(&frames, Images::All, false, dir.path())?;
-    let (_, alone_ss) = mcap_bytes(&frames, Images::Ss, false, dir.path())?;
+    let (ss, _) = mcap_bytes(&frames, (Images::None, 1), true, dir.path())?;
+    let (rgb_ss, alone_none) = mcap_bytes(&frames, (Images::None, 1), false, dir.path())?;
+    let (viewer, alone_all) = mcap_bytes(&frames, (Images::All, 1), false, dir.path())?;
+    let (_, alone_all4) = mcap_bytes(&frames, (Images::All, 4), false, dir.path())?;
+    let (_, alone_ss) = mcap_bytes(&frames, (Images::Ss, 1), false, dir.path())?;
     let alone = |name: &str| match name {
         "all" => alone_all,
+        "all/4" => alone_all4,
         "ss" => alone_ss,
         _ => alone_none,
     };
@@ -255,9 +267,11 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     // What 8 actors like the one above publish, each at its full speed.
     let demand = actor_rate * f64::from(args.actors);
     let mut rows = Vec::new();
-    for (name, images) in [("all", Images::All), ("ss", Images::Ss), ("none", Images::None)] {
+    for (name, images, every) in
+        [("all", Images::All, 1), ("all/4", Images::All, 4), ("ss", Images::Ss, 1), ("none", Images::None, 1)]
+    {
         tracing::info!(actors = args.actors, images = name, "recorder throughput");
-        let (mps, mbps) = throughput(&frames, args.actors, images, dir.path())?;
+        let (mps, mbps) = throughput(&frames, args.actors, (images, every), dir.path())?;
         rows.push(ThroughputRow {
             images: name,
             writer_messages_per_second: alone(name),
@@ -298,6 +312,7 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
             r.images, r.writer_messages_per_second, r.messages_per_second, r.megabytes_per_second, r.keeps_up
         );
     }
-    println!("(keeps up: the writer alone against the demand; on the bus the 8 publishers share the same 2 cores)");
+    println!("(all/4: viewer images for every 4th step; keeps up: the writer alone against the demand;");
+    println!(" on the bus the 8 publishers share the recorder's 2 cores)");
     Ok(())
 }

@@ -26,6 +26,10 @@ pub struct RecorderArgs {
     /// coloured masks), ss (masks only) or none.
     #[arg(long, default_value = "all")]
     images: Images,
+    /// Viewer images for every n-th step only (the protobuf channels keep
+    /// every step): 4 lets one recorder keep up with more actors.
+    #[arg(long, default_value_t = 1)]
+    image_every: u32,
     /// Start a new file after this many megabytes of messages.
     #[arg(long, default_value_t = 2048)]
     rotate_mb: u64,
@@ -68,6 +72,7 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
         rotate_bytes: Some(args.rotate_mb.max(1) << 20),
         rotate_episodes: args.rotate_episodes,
         images: args.images,
+        image_every: args.image_every,
         metadata,
         ..WriterOptions::default()
     };
