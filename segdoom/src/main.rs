@@ -54,7 +54,8 @@ enum Command {
     /// Record everything a run publishes into MCAP episode logs (zstd chunks,
     /// Foxglove image channels, rotation); Ctrl-C finishes the file.
     Recorder(log_cmd::RecorderArgs),
-    /// Use a recording: put it back on the bus, or compute its statistics.
+    /// Use a recording: back onto the bus, episode statistics, heatmaps,
+    /// videos, segmentation datasets.
     Replay(log_cmd::ReplayArgs),
     /// Benchmarks with their baselines measured in the same run.
     #[command(subcommand)]
