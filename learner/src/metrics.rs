@@ -52,6 +52,12 @@ pub const EPISODE_COLUMNS: [&str; 12] = [
     "shotgun_share",
 ];
 
+/// Share of an episode's steps with the shotgun selected (SELECTED_WEAPON 3,
+/// DESIGN.md section 5).
+pub fn shotgun_share(e: &EpisodeSummary) -> f32 {
+    e.weapons.iter().filter(|w| w.weapon == 3).map(|w| w.share).sum()
+}
+
 /// One row per finished episode, as the actors summarised it; what plots of
 /// frags over training (and `segdoom eval`'s baselines) are drawn from.
 pub struct EpisodeCsv {
@@ -74,8 +80,7 @@ impl EpisodeCsv {
 
     /// Appends one episode, seen when the learner stood at `steps`.
     pub fn record(&mut self, steps: u64, e: &EpisodeSummary) -> Result<()> {
-        // SELECTED_WEAPON 3 is the shotgun (DESIGN.md section 5).
-        let shotgun = e.weapons.iter().filter(|w| w.weapon == 3).map(|w| w.share).sum::<f32>();
+        let shotgun = shotgun_share(e);
         // Actor ids are RunId-like (no commas), but a foreign one must not
         // break the columns.
         let actor = e.actor_id.replace([',', '\n', '\r'], "_");

@@ -69,7 +69,7 @@ fn open(a: BusArgs) -> anyhow::Result<zenoh::Session> {
 /// Captures `steps` per env of random play; returns the frames and the
 /// actor's steps/s while capturing.
 fn capture(args: &RecorderBenchArgs) -> anyhow::Result<(Vec<Vec<u8>>, f64)> {
-    let ep = format!("tcp/127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port());
+    let ep = crate::train_cmd::loopback_endpoint()?;
     let sink = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
     let actor_session = open(BusArgs::loopback(vec![], vec![ep]))?;
     let frames: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
@@ -176,7 +176,7 @@ fn throughput(
     (images, image_every): (Images, u32),
     dir: &Path,
 ) -> anyhow::Result<(f64, f64)> {
-    let ep = format!("tcp/127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port());
+    let ep = crate::train_cmd::loopback_endpoint()?;
     let rec_session = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
     let options = WriterOptions { images, image_every, rotate_bytes: None, ..WriterOptions::default() };
     let writer = LogWriter::create(dir, "throughput", options)?;

@@ -124,13 +124,9 @@ impl EvalSummary {
             deaths_mean: mean(&col(|e| e.deaths)),
             damage_mean: mean(&col(|e| e.damage)),
             return_mean: mean(&col(|e| e.total_reward)),
-            shotgun_share: mean(&col(|e| e.weapons.iter().filter(|w| w.weapon == 3).map(|w| w.share).sum())),
+            shotgun_share: mean(&col(segdoom_learner::metrics::shotgun_share)),
         }
     }
-}
-
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
 /// Plays `job.episodes` episodes on `session` and returns their summaries.
@@ -270,7 +266,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     segdoom_common::config::Validate::validate(&actor)?;
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     let _guard = runtime.enter();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let endpoint = train_cmd::loopback_endpoint()?;
     let session = runtime.block_on(BusArgs::loopback(vec![endpoint], vec![]).open())?;
     let (trigger, shutdown) = Shutdown::new();
     runtime.block_on(async { trigger_on_signals(trigger) });

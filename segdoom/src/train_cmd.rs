@@ -173,8 +173,9 @@ fn load(args: &TrainArgs) -> anyhow::Result<(TrainConfig, String)> {
     Ok((config, text))
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+/// A free TCP endpoint on loopback for a session of our own to listen on.
+pub(crate) fn loopback_endpoint() -> anyhow::Result<String> {
+    Ok(format!("tcp/127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port()))
 }
 
 /// One actor child: its stdin is the stop signal (closing it stops the actor).
@@ -301,7 +302,7 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
 
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let _guard = runtime.enter();
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let endpoint = loopback_endpoint()?;
     let session = runtime.block_on(BusArgs::loopback(vec![endpoint.clone()], vec![]).open())?;
     let (trigger, shutdown) = Shutdown::new();
     runtime.block_on(async { trigger_on_signals(trigger) });
