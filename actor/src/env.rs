@@ -14,11 +14,15 @@ use crate::game::{DoomGame, GameConfig};
 use crate::gym::{GymConfig, GymEnv, GymObs, ObsKind};
 use crate::obs::{FrameStack, assemble, channels, wire_frames};
 use crate::reward::{RewardConfig, RewardShaper, Vars};
+use crate::segment::{SegmentClient, SsSource};
 use crate::{Error, Result, mask};
+use segdoom_common::classes::{Confusion, status_bar_row};
 
 /// Which environment an actor steps.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
+// A config value, made once per environment: its size does not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum EnvConfig {
     /// A ViZDoom deathmatch (the thesis game).
     Doom(DoomEnvConfig),
@@ -44,6 +48,16 @@ pub struct DoomEnvConfig {
     pub game: GameConfig,
     /// The reward (thesis defaults).
     pub reward: RewardConfig,
+    /// Where SS masks come from: `ground_truth` (the labels buffer) or
+    /// `model` (the segmentation service, `segdoom segmenter serve`; the
+    /// episode summaries then carry the online mIoU against the ground truth).
+    pub ss_source: SsSource,
+    /// With `ss_source = "model"`: seconds to wait for a mask before asking
+    /// again (three tries, then the step fails).
+    pub segment_timeout_s: f64,
+    /// The service's client (set by the actor service, not from configs).
+    #[serde(skip)]
+    pub segmenter: Option<SegmentClient>,
     /// Also encode every observation's RGB frame and ground-truth mask for
     /// episode logs (set from the actor's `capture`, not from env configs).
     #[serde(skip)]
@@ -57,6 +71,9 @@ impl Default for DoomEnvConfig {
             stack: 4,
             game: GameConfig::default(),
             reward: RewardConfig::default(),
+            ss_source: SsSource::GroundTruth,
+            segment_timeout_s: 5.0,
+            segmenter: None,
             capture: false,
         }
     }
@@ -80,6 +97,19 @@ impl EnvConfig {
                     return Err(Error::Config(
                         "a deathmatch has image observations: rgb, ss, rgb_ss or ss_stack".into(),
                     ));
+                }
+                if d.ss_source == SsSource::Model && d.representation == Representation::Rgb {
+                    return Err(Error::Config(
+                        "ss_source = \"model\" with representation = \"rgb\": RGB agents use no masks; choose ss, \
+                         rgb_ss or ss_stack"
+                            .into(),
+                    ));
+                }
+                if !(d.segment_timeout_s > 0.0 && d.segment_timeout_s <= 600.0) {
+                    return Err(Error::Config(format!(
+                        "segment_timeout_s = {}: use a positive number of seconds up to 600",
+                        d.segment_timeout_s
+                    )));
                 }
                 if d.representation == Representation::SsStack && !(1..=16).contains(&d.stack) {
                     return Err(Error::Config(format!("stack = {}: use 1 to 16 masks (thesis: 4)", d.stack)));
@@ -125,6 +155,9 @@ pub struct EpisodeStats {
     pub seconds: f64,
     /// Steps spent with each SELECTED_WEAPON.
     pub weapon_steps: BTreeMap<u32, u32>,
+    /// With served masks: their mIoU against the ground truth over the
+    /// episode (rows above the status bar).
+    pub online_miou: Option<f64>,
 }
 
 /// One step's outcome.
@@ -257,6 +290,8 @@ pub struct DoomEnv {
     last: EnvObs,
     /// The episode has had no steps yet (a reset need not start another).
     fresh: bool,
+    /// With served masks: their confusion against the ground truth this episode.
+    confusion: Option<Confusion>,
 }
 
 impl DoomEnv {
@@ -272,11 +307,12 @@ impl DoomEnv {
             shaper: RewardShaper::new(config.reward.clone(), &start),
             tracker: Tracker::new(start),
             game,
-            config,
             stack: FrameStack::new(k),
             mask: vec![0; pixels],
             last: EnvObs::default(),
             fresh: true,
+            confusion: (config.ss_source == SsSource::Model).then(Confusion::default),
+            config,
         })
     }
 
@@ -290,32 +326,34 @@ impl DoomEnv {
         &self.game
     }
 
-    /// Observes the current state: builds the mask, pushes it (or restarts
-    /// the stack), assembles the policy input and encodes the wire frames,
-    /// all on ViZDoom's buffers in place. `None` between episodes.
+    /// Observes the current state: builds the mask (or asks the service for
+    /// one), pushes it (or restarts the stack), assembles the policy input and
+    /// encodes the wire frames. `None` between episodes.
     fn observe(&mut self, reset_stack: bool) -> Result<Option<(EnvObs, Vars)>> {
-        let Self { game, config, stack, mask, .. } = self;
+        let Self { game, config, stack, mask, confusion, .. } = self;
         let (h, w) = (config.game.height, config.game.width);
-        let repr = config.representation;
-        let out = game.with_state(|s| -> Result<(EnvObs, Vars)> {
+        let served = config.segmenter.clone().filter(|_| config.ss_source == SsSource::Model);
+        let Some(client) = served else {
+            // Ground truth: everything on ViZDoom's buffers in place.
+            let out = game.with_state(|s| {
+                mask::build_mask(s.labels_buffer, w as usize, s.labels, mask);
+                build_obs(config, stack, reset_stack, s.rgb, mask, mask, s.vars)
+            })?;
+            return out.transpose();
+        };
+        // The frame is copied out so no interpreter lock is held while the
+        // service works: the actor's other environments step meanwhile.
+        let state = game.with_state(|s| {
             mask::build_mask(s.labels_buffer, w as usize, s.labels, mask);
-            if reset_stack {
-                stack.reset(mask);
-            } else {
-                stack.push(mask);
-            }
-            let mut input = vec![0u8; channels(repr, stack.depth()) * mask.len()];
-            assemble(repr, s.rgb, stack, &mut input)?;
-            let (shape, classes) = (MaskShape::new(h, w), mask::CLASS_NAMES.len() as u32);
-            let frames = wire_frames(repr, s.rgb, mask, shape, classes)?;
-            let (capture, capture_vars) = if config.capture {
-                (wire_frames(Representation::RgbSs, s.rgb, mask, shape, classes)?, Some(wire_vars(&s.vars, false)))
-            } else {
-                (Vec::new(), None)
-            };
-            Ok((EnvObs { input, vector: Vec::new(), frames, capture, capture_vars }, s.vars))
+            (s.rgb.to_vec(), s.vars)
         })?;
-        out.transpose()
+        let Some((rgb, vars)) = state else { return Ok(None) };
+        let predicted = client.segment(&rgb, h, w)?;
+        if let Some(c) = confusion {
+            let rows = status_bar_row(h as usize) * w as usize;
+            c.add(&predicted[..rows], &mask[..rows]);
+        }
+        build_obs(config, stack, reset_stack, &rgb, &predicted, mask, vars).map(Some)
     }
 
     /// Observes, or falls back to the last observation and the slow
@@ -340,6 +378,9 @@ impl DoomEnv {
             self.game.new_episode()?;
         }
         self.fresh = true;
+        if let Some(c) = &mut self.confusion {
+            *c = Confusion::default();
+        }
         let (obs, vars) = self.observe_or_last(true)?;
         self.shaper.new_episode(&vars);
         self.tracker = Tracker::new(vars);
@@ -356,7 +397,8 @@ impl DoomEnv {
             let vars = self.game.vars()?;
             let reward = self.shaper.step(&vars).total();
             self.tracker.step(reward, Some(&vars));
-            let stats = self.tracker.finish(Some(&vars));
+            let mut stats = self.tracker.finish(Some(&vars));
+            stats.online_miou = self.confusion.as_ref().map(Confusion::miou).filter(|m| !m.is_nan());
             let (terminated, truncated) = self.shaper.config().end_flags(true);
             let next = self.reset()?;
             return Ok(EnvStep {
@@ -395,6 +437,36 @@ impl DoomEnv {
             next,
         }
     }
+}
+
+/// The observation of one frame: `policy_mask` feeds the stack, the input
+/// and the wire; captures keep the ground truth `truth_mask` (what
+/// segmentation datasets need).
+fn build_obs(
+    config: &DoomEnvConfig,
+    stack: &mut FrameStack,
+    reset_stack: bool,
+    rgb: &[u8],
+    policy_mask: &[u8],
+    truth_mask: &[u8],
+    vars: Vars,
+) -> Result<(EnvObs, Vars)> {
+    let repr = config.representation;
+    if reset_stack {
+        stack.reset(policy_mask);
+    } else {
+        stack.push(policy_mask);
+    }
+    let mut input = vec![0u8; channels(repr, stack.depth()) * policy_mask.len()];
+    assemble(repr, rgb, stack, &mut input)?;
+    let (shape, classes) = (MaskShape::new(config.game.height, config.game.width), mask::CLASS_NAMES.len() as u32);
+    let frames = wire_frames(repr, rgb, policy_mask, shape, classes)?;
+    let (capture, capture_vars) = if config.capture {
+        (wire_frames(Representation::RgbSs, rgb, truth_mask, shape, classes)?, Some(wire_vars(&vars, false)))
+    } else {
+        (Vec::new(), None)
+    };
+    Ok((EnvObs { input, vector: Vec::new(), frames, capture, capture_vars }, vars))
 }
 
 /// A Gymnasium environment with episode statistics.

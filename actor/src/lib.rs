@@ -18,6 +18,7 @@
 //! - [`mask`]: the 13-class mask from the labels buffer.
 //! - [`obs`]: the four representations (RGB, SS, RGB+SS, SS(k)) and their wire frames.
 //! - [`record`]: frames of a real deathmatch into an `.npz` file.
+//! - [`segment`]: masks from the segmentation service (`ss_source = "model"`).
 //! - [`reward`]: the thesis reward from game variables, quirks behind `thesis_compat`.
 
 // Tests may panic on failure; library code may not.
@@ -32,6 +33,7 @@ pub mod mask;
 pub mod obs;
 pub mod record;
 pub mod reward;
+pub mod segment;
 pub mod service;
 pub mod vec_env;
 
@@ -47,6 +49,9 @@ pub enum Error {
     /// The bus failed (zenoh).
     #[error("bus: {0}")]
     Bus(String),
+    /// The segmentation service gave no usable mask.
+    #[error("segmentation service: {0}")]
+    Segment(String),
     /// A frame could not be encoded.
     #[error(transparent)]
     Codec(#[from] segdoom_codec::CodecError),

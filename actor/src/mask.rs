@@ -7,22 +7,7 @@
 //! always drawn last); rows from `status_bar_row` down (the HUD, rows 120-143 at
 //! 144 rows) are class 0.
 
-/// Class names by id.
-pub const CLASS_NAMES: [&str; 13] = [
-    "Floor/Ceiling",
-    "Wall",
-    "ItemFog",
-    "TeleportFog",
-    "BulletPuff",
-    "Blood",
-    "Clip",
-    "ShellBox",
-    "Shotgun",
-    "Medikit",
-    "DeadDoomPlayer",
-    "DoomPlayer",
-    "Self",
-];
+pub use segdoom_common::classes::{CLASS_NAMES, status_bar_row};
 
 /// Class id of Wall.
 pub const WALL: u8 = 1;
@@ -34,11 +19,6 @@ pub const SELF: u8 = 12;
 /// The class of a ViZDoom object name (0 for unknown objects).
 pub fn class_of(object_name: &str) -> u8 {
     CLASS_NAMES[2..12].iter().position(|&n| n == object_name).map_or(0, |i| i as u8 + 2)
-}
-
-/// First HUD row for a frame of `height` rows: the thesis' 120 of 144, scaled.
-pub fn status_bar_row(height: usize) -> usize {
-    height * 120 / 144
 }
 
 /// Builds the mask into `out` (same size as `labels_buffer`). `labels` are the

@@ -27,6 +27,7 @@ use zenoh::qos::CongestionControl;
 
 use crate::acting::{Acting, Choice, PolicyKind};
 use crate::env::{EnvConfig, EnvObs, EpisodeStats};
+use crate::segment::{SegmentClient, SsSource};
 use crate::vec_env::{Outcome, VecEnv};
 use crate::{Error, Result};
 
@@ -292,6 +293,11 @@ pub fn run(
     let mut env = config.env.clone();
     if let EnvConfig::Doom(d) = &mut env {
         d.capture = config.capture;
+        if d.ss_source == SsSource::Model {
+            let timeout = Duration::from_secs_f64(d.segment_timeout_s);
+            d.segmenter = Some(SegmentClient::new(session, &run, id.as_str(), timeout, 3)?);
+            tracing::info!(key = %keys::segment(&run).map_err(bus_err)?, "SS masks come from the segmentation service");
+        }
     }
     let (envs, first) = VecEnv::start(&env, config.envs as usize, config.seed, config.max_restarts)?;
     let acting = Acting::new(config.policy, envs.spec(), &config.device, config.seed, config.deterministic)?;
@@ -639,7 +645,7 @@ fn summary(run: &RunId, id: &ComponentId, env: usize, episode: u64, e: &EpisodeS
             .map(|(&weapon, &n)| WeaponShare { weapon, share: n as f32 / total.max(1) as f32 })
             .collect(),
         policy_version: version,
-        online_miou: None,
+        online_miou: e.online_miou.map(|m| m as f32),
     }
 }
 

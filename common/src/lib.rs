@@ -6,6 +6,7 @@
 //!   flags flattened into every service, and opening a zenoh session from them.
 //! - [`keys`]: every key expression segdoom uses, built here and nowhere else,
 //!   from validated [`keys::RunId`] and [`keys::ComponentId`] newtypes.
+//! - [`classes`]: the 13 semantic classes, the status-bar rows, per-class IoU.
 //! - [`config`]: `deny_unknown_fields` TOML loading with errors naming the file.
 //! - [`shutdown`]: one signal that reaches every task and thread.
 //! - [`telemetry`]: the one tracing initialiser.
@@ -14,6 +15,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod bus;
+pub mod classes;
 pub mod config;
 pub mod keys;
 pub mod shutdown;

@@ -28,6 +28,11 @@ impl Adam {
         Self { lr, beta1: 0.9, beta2: 0.999, eps: 1e-5, step: 0, exp_avg: BTreeMap::new(), exp_avg_sq: BTreeMap::new() }
     }
 
+    /// Adam with PyTorch's betas and the given eps (PyTorch's default: 1e-8).
+    pub fn with_eps(lr: f64, eps: f64) -> Self {
+        Self { eps, ..Self::new(lr) }
+    }
+
     /// Steps taken.
     pub fn steps(&self) -> i64 {
         self.step

@@ -52,30 +52,43 @@ pub fn load_var_store(vs: &tch::nn::VarStore, bytes: &[u8], ignore: &[&str]) -> 
     Ok(())
 }
 
+/// Saves every variable of `vs` as a float32 safetensors file (sorted by
+/// name, with `num_batches_tracked` beside each batch norm so PyTorch's
+/// strict `load_state_dict` accepts it) with `metadata`.
+pub fn var_store_to_safetensors(vs: &tch::nn::VarStore, metadata: HashMap<String, String>) -> Result<Vec<u8>> {
+    let mut named: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (name, t) in &vs.variables() {
+        let t = t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
+        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        let values = Vec::<f32>::try_from(t.flatten(0, -1)).map_err(werr)?;
+        let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        named.push((name.clone(), Dtype::F32, shape, bytes));
+        if let Some(prefix) = name.strip_suffix("running_mean") {
+            named.push((format!("{prefix}{NUM_BATCHES}"), Dtype::I64, vec![], 0i64.to_le_bytes().to_vec()));
+        }
+    }
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let views = named
+        .iter()
+        .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.as_str(), v)))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(werr)?;
+    let mut meta = metadata;
+    meta.insert("format".to_string(), "pt".to_string());
+    safetensors::serialize(views, Some(meta)).map_err(werr)
+}
+
+/// One metadata value of a safetensors file, if present.
+pub fn safetensors_metadata(bytes: &[u8], key: &str) -> Result<Option<String>> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(werr)?;
+    Ok(meta.metadata().as_ref().and_then(|m| m.get(key).cloned()))
+}
+
 impl Policy {
     /// The weights as safetensors bytes.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let mut named: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-        let vars = self.var_store().variables();
-        for (name, t) in &vars {
-            let t = t.to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
-            let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-            let values = Vec::<f32>::try_from(t.flatten(0, -1)).map_err(werr)?;
-            let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-            named.push((name.clone(), Dtype::F32, shape, bytes));
-            if let Some(prefix) = name.strip_suffix("running_mean") {
-                named.push((format!("{prefix}{NUM_BATCHES}"), Dtype::I64, vec![], 0i64.to_le_bytes().to_vec()));
-            }
-        }
-        named.sort_by(|a, b| a.0.cmp(&b.0));
-        let views = named
-            .iter()
-            .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.as_str(), v)))
-            .collect::<std::result::Result<Vec<_>, _>>()
-            .map_err(werr)?;
         let spec = serde_json::to_string(self.spec()).map_err(werr)?;
-        let meta = HashMap::from([(SPEC_KEY.to_string(), spec), ("format".to_string(), "pt".to_string())]);
-        safetensors::serialize(views, Some(meta)).map_err(werr)
+        var_store_to_safetensors(self.var_store(), HashMap::from([(SPEC_KEY.to_string(), spec)]))
     }
 
     /// Loads weights into this network: every variable must be present with its
@@ -99,13 +112,9 @@ impl Policy {
 
     /// The spec stored in a safetensors file's metadata.
     pub fn spec_of_safetensors(bytes: &[u8]) -> Result<NetworkSpec> {
-        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(werr)?;
-        let json = meta
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get(SPEC_KEY))
+        let json = safetensors_metadata(bytes, SPEC_KEY)?
             .ok_or_else(|| Error::Weights(format!("no {SPEC_KEY} metadata: not a segdoom policy file")))?;
-        let spec: NetworkSpec = serde_json::from_str(json).map_err(werr)?;
+        let spec: NetworkSpec = serde_json::from_str(&json).map_err(werr)?;
         spec.validate()?;
         Ok(spec)
     }

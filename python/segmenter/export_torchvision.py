@@ -1,6 +1,7 @@
 """Saves a torchvision DeepLabV3 state dict as .safetensors for segdoom.
 
-usage: export_torchvision.py OUT.safetensors [--arch resnet50|resnet101]
+usage: export_torchvision.py OUT.safetensors
+       [--arch resnet50|resnet101|mobilenet_v3_large]
        [--classes 13] [--seed 0] [--weights FILE.pth] [--input IN.safetensors
        --logits OUT_LOGITS.safetensors]
 
@@ -14,13 +15,23 @@ import argparse
 
 import torch
 from safetensors.torch import load_file, save_file
-from torchvision.models.segmentation import deeplabv3_resnet50, deeplabv3_resnet101
+from torchvision.models.segmentation import (
+    deeplabv3_mobilenet_v3_large,
+    deeplabv3_resnet50,
+    deeplabv3_resnet101,
+)
+
+BUILDERS = {
+    "resnet50": deeplabv3_resnet50,
+    "resnet101": deeplabv3_resnet101,
+    "mobilenet_v3_large": deeplabv3_mobilenet_v3_large,
+}
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out")
-    p.add_argument("--arch", default="resnet50", choices=["resnet50", "resnet101"])
+    p.add_argument("--arch", default="resnet50", choices=sorted(BUILDERS))
     p.add_argument("--classes", type=int, default=13)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--weights")
@@ -28,7 +39,7 @@ def main():
     p.add_argument("--logits")
     a = p.parse_args()
     torch.manual_seed(a.seed)
-    build = deeplabv3_resnet50 if a.arch == "resnet50" else deeplabv3_resnet101
+    build = BUILDERS[a.arch]
     model = build(weights=None, weights_backbone=None, num_classes=a.classes, aux_loss=False)
     if a.weights:
         state = torch.load(a.weights, map_location="cpu")

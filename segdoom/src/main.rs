@@ -10,12 +10,14 @@ mod actor_cmd;
 mod bench_cmd;
 mod bench_learner;
 mod bench_recorder;
+mod bench_segmenter;
 mod bench_train;
 mod codec_cmd;
 mod eval_cmd;
 mod game_args;
 mod log_cmd;
 mod plot;
+mod segmenter_cmd;
 mod train_cmd;
 
 /// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
@@ -57,6 +59,10 @@ enum Command {
     /// Use a recording: back onto the bus, episode statistics, heatmaps,
     /// videos, segmentation datasets.
     Replay(log_cmd::ReplayArgs),
+    /// Semantic segmentation: train DeepLabV3 on recordings, score it (mIoU),
+    /// and serve batched masks to actors (`ss_source = "model"`).
+    #[command(subcommand)]
+    Segmenter(segmenter_cmd::SegmenterCommand),
     /// Benchmarks with their baselines measured in the same run.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -79,6 +85,10 @@ enum BenchCommand {
     /// Bytes per recorded agent step against the thesis' .npz of the same
     /// frames, and recorder messages/s and MB/s against 8 actors' output.
     Recorder(bench_recorder::RecorderBenchArgs),
+    /// Segmentation service frames/s at batch 1, 4, 16 and 32 (forward passes
+    /// and the dynamic-batching service with that many concurrent clients),
+    /// and actor steps/s with served masks against ground-truth SS.
+    Segmenter(bench_segmenter::SegmenterBenchArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -105,10 +115,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval_cmd::eval(args),
         Command::Recorder(args) => log_cmd::recorder(args),
         Command::Replay(args) => log_cmd::replay(args),
+        Command::Segmenter(c) => segmenter_cmd::segmenter(c),
         Command::Bench(BenchCommand::Actor(args)) => bench_cmd::actor(args),
         Command::Bench(BenchCommand::Learner(args)) => bench_learner::learner(args),
         Command::Bench(BenchCommand::Train(args)) => bench_train::train(args),
         Command::Bench(BenchCommand::Recorder(args)) => bench_recorder::recorder(args),
+        Command::Bench(BenchCommand::Segmenter(args)) => bench_segmenter::segmenter(args),
     }
 }
 

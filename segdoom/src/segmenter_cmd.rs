@@ -1,0 +1,354 @@
+//! `segdoom segmenter`: train DeepLabV3 on episode-log datasets, score it
+//! (per-class IoU, the thesis' table), and serve batched masks to actors.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use segdoom_common::bus::BusArgs;
+use segdoom_common::keys::{ComponentId, RunId};
+use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
+use segdoom_segmenter::data::Dataset;
+use segdoom_segmenter::eval::{IouRow, confusion, table};
+use segdoom_segmenter::model::{Backbone, ModelSpec, Segmenter};
+use segdoom_segmenter::serve::{ServeConfig, serve};
+use segdoom_segmenter::train::{TrainOptions, train};
+
+/// `segdoom segmenter` jobs.
+#[derive(Debug, clap::Subcommand)]
+pub enum SegmenterCommand {
+    /// Train DeepLabV3 on recorded frames (RGB + ground-truth SS), the thesis
+    /// recipe by default: rows 0-119, ImageNet mean/std, Adam 1e-4 decaying
+    /// exponentially to 1e-5, batch 32, cross-entropy, 90/10 split, 20
+    /// epochs, a checkpoint per epoch. Ctrl-C (or --max-minutes) stops with a
+    /// checkpoint that --resume continues.
+    Train(TrainArgs),
+    /// Per-class IoU and mIoU of a model on recorded frames, in the layout of
+    /// the thesis' IoU table (classes absent from prediction and truth: NaN).
+    Eval(EvalArgs),
+    /// Serve masks on segdoom/<run>/segment to every actor with
+    /// `ss_source = "model"`, batching their requests dynamically.
+    Serve(ServeArgs),
+}
+
+/// Where a model comes from.
+#[derive(Debug, clap::Args)]
+pub struct ModelArgs {
+    /// A model file: `model.safetensors`/`best.safetensors` of a training run
+    /// (or the run directory itself: its best model), or a torchvision export
+    /// (python/segmenter/export_torchvision.py) with --backbone.
+    #[arg(long, value_name = "FILE|DIR")]
+    model: PathBuf,
+    /// The backbone of a torchvision export (segdoom files carry theirs).
+    #[arg(long, value_enum)]
+    backbone: Option<Backbone>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// libtorch CPU threads [default: libtorch's].
+    #[arg(long)]
+    threads: Option<i32>,
+}
+
+impl ModelArgs {
+    fn load(&self) -> anyhow::Result<Segmenter> {
+        if let Some(n) = self.threads {
+            tch::set_num_threads(n);
+        }
+        let device = segdoom_policy::parse_device(&self.device)?;
+        let path = if self.model.is_dir() { self.model.join("best.safetensors") } else { self.model.clone() };
+        let path = if path.exists() || !self.model.is_dir() { path } else { self.model.join("model.safetensors") };
+        Ok(Segmenter::load(&path, self.backbone.map(ModelSpec::new), device)?)
+    }
+}
+
+/// `segdoom segmenter train` arguments.
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Episode logs (.mcap files or directories of them) with RGB and
+    /// ground-truth masks: `segdoom eval --record DIR`, `segdoom recorder`,
+    /// or `segdoom replay dataset`.
+    #[arg(long, required = true, num_args = 1.., value_name = "MCAP|DIR")]
+    data: Vec<PathBuf>,
+    /// Output directory (models, metrics.csv, tb/, checkpoint/).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Continue the run in --out from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Backbone (thesis: resnet101; mobilenet_v3_large is torchvision's light
+    /// one; small, a five-layer dilated CNN, is what trains in minutes on a CPU).
+    #[arg(long, value_enum, default_value = "resnet101")]
+    backbone: Backbone,
+    /// Network input ROWSxCOLS: the rows above the status bar are resized to
+    /// this (e.g. 60x128 trains four times faster than 120x256) [default:
+    /// the frames' own size].
+    #[arg(long, value_name = "ROWSxCOLS", value_parser = parse_size)]
+    input: Option<[u32; 2]>,
+    /// Channels per ASPP branch [default: 256, torchvision's; 64 for small].
+    #[arg(long)]
+    head_channels: Option<u32>,
+    /// Passes over the training frames (thesis: 20).
+    #[arg(long, default_value_t = 20)]
+    epochs: u32,
+    /// Frames per step (thesis: 32).
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Initial learning rate (thesis: 1e-4).
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    /// Final learning rate, reached exponentially (thesis: ~1e-5).
+    #[arg(long, default_value_t = 1e-5)]
+    lr_end: f64,
+    /// Share of frames held out, in blocks of 50 consecutive frames (thesis: 0.1).
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    /// Seeds the split, shuffles and initial weights.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Stop after this many minutes, with a checkpoint (--resume continues).
+    #[arg(long)]
+    max_minutes: Option<f64>,
+    /// Start from these weights (a torchvision export of the same backbone,
+    /// e.g. pretrained ones you converted, or a segdoom model).
+    #[arg(long, value_name = "FILE")]
+    init: Option<PathBuf>,
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// libtorch CPU threads [default: libtorch's].
+    #[arg(long)]
+    threads: Option<i32>,
+    /// Print the final report as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_size(s: &str) -> Result<[u32; 2], String> {
+    let (h, w) = s.split_once('x').ok_or_else(|| format!("{s:?}: write ROWSxCOLS, e.g. 60x128"))?;
+    let parse = |v: &str| v.trim().parse::<u32>().ok().filter(|&n| (8..=2048).contains(&n));
+    match (parse(h), parse(w)) {
+        (Some(h), Some(w)) => Ok([h, w]),
+        _ => Err(format!("{s:?}: rows and columns must be whole numbers from 8 to 2048")),
+    }
+}
+
+fn open_data(paths: &[PathBuf]) -> anyhow::Result<Dataset> {
+    let data = Dataset::open(paths)?;
+    tracing::info!(
+        frames = data.len(),
+        episodes = data.episodes(),
+        size = format!("{}x{}", data.width, data.height),
+        encoded_mb = format!("{:.1}", data.encoded_bytes() as f64 / 1e6),
+        "dataset"
+    );
+    Ok(data)
+}
+
+fn bar(len: u64, template: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "),
+    );
+    bar
+}
+
+fn signals() -> anyhow::Result<(tokio::runtime::Runtime, Shutdown)> {
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
+    let (trigger, shutdown) = Shutdown::new();
+    runtime.block_on(async { trigger_on_signals(trigger) });
+    Ok((runtime, shutdown))
+}
+
+/// Runs `segdoom segmenter ...`.
+pub fn segmenter(command: SegmenterCommand) -> anyhow::Result<()> {
+    match command {
+        SegmenterCommand::Train(a) => train_cmd(a),
+        SegmenterCommand::Eval(a) => eval_cmd(a),
+        SegmenterCommand::Serve(a) => serve_cmd(a),
+    }
+}
+
+fn train_cmd(a: TrainArgs) -> anyhow::Result<()> {
+    if let Some(n) = a.threads {
+        tch::set_num_threads(n);
+    }
+    let device = segdoom_policy::parse_device(&a.device)?;
+    let data = open_data(&a.data)?;
+    let options = TrainOptions {
+        spec: ModelSpec {
+            input: a.input,
+            head_channels: a.head_channels.unwrap_or(a.backbone.default_head_channels()),
+            ..ModelSpec::new(a.backbone)
+        },
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        lr_end: a.lr_end,
+        val_fraction: a.val_fraction,
+        seed: a.seed,
+        max_minutes: a.max_minutes,
+        init: a.init.clone(),
+    };
+    let (_runtime, shutdown) = signals()?;
+    let progress =
+        if a.json { ProgressBar::hidden() } else { bar(0, "{elapsed_precise} [{bar:30}] {pos}/{len} steps {msg}") };
+    let mut last_miou = None;
+    let report = train(&data, &a.out, &options, a.resume, device, &shutdown, &mut |p| {
+        progress.set_length(p.total_steps);
+        progress.set_position(p.step);
+        if p.val_miou.is_some() {
+            last_miou = p.val_miou;
+        }
+        let miou = last_miou.map_or(String::new(), |m| format!(", held-out mIoU {m:.3}"));
+        progress.set_message(format!("epoch {} loss {:.4} lr {:.1e}{miou}", p.epoch, p.loss, p.lr));
+    })?;
+    progress.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    println!(
+        "{} steps, {} epochs, {:.0} s, {:.1} training frames/s ({} train / {} held-out frames){}",
+        report.steps,
+        report.epochs,
+        report.seconds,
+        report.frames_per_second,
+        report.frames.0,
+        report.frames.1,
+        if report.stopped_early { "; stopped early, --resume continues" } else { "" }
+    );
+    if let Some(v) = &report.val {
+        print!("{}", table(&[v.clone(), IouRow::thesis_map1()]));
+    }
+    println!("model: {}", a.out.join("model.safetensors").display());
+    Ok(())
+}
+
+/// `segdoom segmenter eval` arguments.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Episode logs with RGB and ground-truth masks (.mcap files or directories).
+    #[arg(long, required = true, num_args = 1.., value_name = "MCAP|DIR")]
+    data: Vec<PathBuf>,
+    /// Which frames: all, or the held-out (val) / training (train) side of the
+    /// split `segmenter train` made with --val-fraction and --seed.
+    #[arg(long, default_value = "all", value_parser = ["all", "val", "train"])]
+    split: String,
+    /// The split's held-out share (as in training).
+    #[arg(long, default_value_t = 0.1)]
+    val_fraction: f64,
+    /// The split's seed (as in training).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frames per forward pass.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// The row's name in the table [default: the first data path's name].
+    #[arg(long)]
+    name: Option<String>,
+    /// Print JSON (per-class IoU, null for NaN) instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
+    let model = a.model.load()?;
+    let data = open_data(&a.data)?;
+    let indices: Vec<usize> = match a.split.as_str() {
+        "all" => (0..data.len()).collect(),
+        side => {
+            let (train, val) = data.split(a.val_fraction, a.seed);
+            if side == "val" { val } else { train }
+        }
+    };
+    if indices.is_empty() {
+        bail!("no frames on the {} side of the split", a.split);
+    }
+    let progress = if a.json {
+        ProgressBar::hidden()
+    } else {
+        bar(indices.len() as u64, "{elapsed_precise} [{bar:30}] {pos}/{len} frames")
+    };
+    let c = confusion(&model, &data, &indices, a.batch, &mut |n| progress.set_position(n as u64))?;
+    progress.finish_and_clear();
+    let name = a
+        .name
+        .clone()
+        .unwrap_or_else(|| a.data[0].file_stem().map_or_else(|| "data".into(), |s| s.to_string_lossy().into_owned()));
+    let row = IouRow::new(&name, indices.len(), &c);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&row)?);
+    } else {
+        print!("{}", table(&[row, IouRow::thesis_map1()]));
+    }
+    Ok(())
+}
+
+/// `segdoom segmenter serve` arguments.
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    model: ModelArgs,
+    /// The run whose actors it serves (segdoom/<run>/segment).
+    #[arg(long, default_value = "default")]
+    run: String,
+    /// This service's id in stats.
+    #[arg(long, default_value = "segmenter")]
+    id: String,
+    /// Frames per forward pass at most.
+    #[arg(long, default_value_t = 32)]
+    max_batch: usize,
+    /// Milliseconds a batch waits for more requests after its first.
+    #[arg(long, default_value_t = 5.0)]
+    max_wait_ms: f64,
+    /// Seconds between stats (logged, and published on segdoom/<run>/stats/<id>).
+    #[arg(long, default_value_t = 10.0)]
+    stats_interval_s: f64,
+    /// Stop after this many requests (for benchmarks and tests).
+    #[arg(long)]
+    max_requests: Option<u64>,
+    /// Print the final report as JSON on exit.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+fn serve_cmd(a: ServeArgs) -> anyhow::Result<()> {
+    if !(a.max_wait_ms >= 0.0 && a.max_wait_ms <= 10_000.0) {
+        bail!("--max-wait-ms {}: use 0 to 10000", a.max_wait_ms);
+    }
+    let model = a.model.load()?;
+    let config = ServeConfig {
+        run: RunId::new(a.run.clone())?,
+        id: ComponentId::new(a.id.clone())?,
+        max_batch: a.max_batch.max(1),
+        max_wait: Duration::from_secs_f64(a.max_wait_ms / 1e3),
+        stats_interval_s: a.stats_interval_s,
+        max_requests: a.max_requests,
+    };
+    let (runtime, shutdown) = signals()?;
+    let _guard = runtime.enter();
+    let session = runtime.block_on(a.bus.open()).context("the bus")?;
+    let report = serve(&session, &model, &config, &shutdown);
+    let _ = runtime.block_on(async { session.close().await });
+    let report = report?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        tracing::info!(
+            requests = report.requests,
+            frames = report.frames,
+            errors = report.errors,
+            mean_batch = format!("{:.1}", report.mean_batch),
+            p50_ms = format!("{:.1}", report.latency_ms.p50),
+            p99_ms = format!("{:.1}", report.latency_ms.p99),
+            "segmentation service stopped"
+        );
+    }
+    Ok(())
+}
