@@ -164,18 +164,31 @@ impl VecEnv {
         }
         let mut first: Vec<Option<EnvObs>> = vec![None; n];
         let mut spec: Option<NetworkSpec> = None;
-        for _ in 0..n {
-            let Ok((i, _, Reply::Started(started))) = replies.recv() else {
-                return Err(Error::Config("an environment stopped while starting".into()));
-            };
-            let (s, obs) = started.map_err(|e| Error::Config(format!("environment {i}: {e}")))?;
-            if spec.as_ref().is_some_and(|p| *p != s) {
-                return Err(Error::Config(format!("environment {i} needs a different network ({s:?})")));
+        let mut collect = || -> Result<NetworkSpec> {
+            for _ in 0..n {
+                let Ok((i, _, Reply::Started(started))) = replies.recv() else {
+                    return Err(Error::Config("an environment stopped while starting".into()));
+                };
+                let (s, obs) = started.map_err(|e| Error::Config(format!("environment {i}: {e}")))?;
+                if spec.as_ref().is_some_and(|p| *p != s) {
+                    return Err(Error::Config(format!("environment {i} needs a different network ({s:?})")));
+                }
+                spec = Some(s);
+                first[i] = Some(obs);
             }
-            spec = Some(s);
-            first[i] = Some(obs);
-        }
-        let spec = spec.ok_or_else(|| Error::Config("an actor needs at least one environment".into()))?;
+            spec.take().ok_or_else(|| Error::Config("an actor needs at least one environment".into()))
+        };
+        let spec = match collect() {
+            Ok(spec) => spec,
+            Err(e) => {
+                // The others may be starting engines still: let them finish
+                // and close, or a process that exits now orphans them (seen
+                // here: an engine outlived its actor and held the actor's
+                // stdout open).
+                join_workers(workers);
+                return Err(e);
+            }
+        };
         let first = first.into_iter().map(Option::unwrap_or_default).collect();
         let config = config.clone();
         Ok((Self { workers, replies, reply_tx, config, seed, max_restarts, spec }, first))
@@ -241,21 +254,25 @@ impl VecEnv {
 
 impl Drop for VecEnv {
     fn drop(&mut self) {
-        // Closing the command channels ends every worker, which closes its
-        // engine; wait for them so no engine process outlives the actor, but
-        // never for one stuck inside ViZDoom (30 s at most).
-        let workers: Vec<(Option<JoinHandle<()>>, Arc<AtomicBool>)> =
-            self.workers.drain(..).map(|mut w| (w.thread.take(), w.exited.clone())).collect();
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-        for (thread, exited) in workers {
-            while !exited.load(Ordering::SeqCst) && std::time::Instant::now() < deadline {
-                std::thread::sleep(std::time::Duration::from_millis(10));
-            }
-            if exited.load(Ordering::SeqCst)
-                && let Some(t) = thread
-            {
-                let _ = t.join();
-            }
+        join_workers(std::mem::take(&mut self.workers));
+    }
+}
+
+/// Closing the command channels ends every worker, which closes its engine;
+/// waits for them so no engine process outlives the actor, but never for one
+/// stuck inside ViZDoom (30 s at most).
+fn join_workers(workers: Vec<Worker>) {
+    let workers: Vec<(Option<JoinHandle<()>>, Arc<AtomicBool>)> =
+        workers.into_iter().map(|mut w| (w.thread.take(), w.exited.clone())).collect();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    for (thread, exited) in workers {
+        while !exited.load(Ordering::SeqCst) && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        if exited.load(Ordering::SeqCst)
+            && let Some(t) = thread
+        {
+            let _ = t.join();
         }
     }
 }

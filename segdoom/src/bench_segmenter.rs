@@ -55,12 +55,8 @@ pub struct SegmenterBenchArgs {
     /// ../shared/maps/segdoom].
     #[command(flatten)]
     game: crate::game_args::GameArgs,
-    /// cpu, cuda, cuda:N or auto.
-    #[arg(long, default_value = "auto")]
-    device: String,
-    /// libtorch CPU threads [default: libtorch's].
-    #[arg(long)]
-    threads: Option<i32>,
+    #[command(flatten)]
+    device: crate::segmenter_cmd::DeviceArgs,
     /// Print JSON instead of tables.
     #[arg(long)]
     json: bool,
@@ -257,10 +253,7 @@ fn actor_row(args: &SegmenterBenchArgs, model: &Segmenter, source: SsSource) -> 
 
 /// Runs `segdoom bench segmenter`.
 pub fn segmenter(args: SegmenterBenchArgs) -> anyhow::Result<()> {
-    if let Some(n) = args.threads {
-        tch::set_num_threads(n);
-    }
-    let device = segdoom_policy::parse_device(&args.device)?;
+    let device = args.device.apply()?;
     let model = match &args.model {
         Some(p) => Segmenter::load(p, Some(ModelSpec::new(args.backbone)), device)?,
         None => Segmenter::new(ModelSpec::new(args.backbone), device),

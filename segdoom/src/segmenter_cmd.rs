@@ -32,6 +32,27 @@ pub enum SegmenterCommand {
     Serve(ServeArgs),
 }
 
+/// Where tch runs.
+#[derive(Debug, clap::Args)]
+pub struct DeviceArgs {
+    /// cpu, cuda, cuda:N or auto.
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// libtorch CPU threads [default: libtorch's].
+    #[arg(long)]
+    threads: Option<i32>,
+}
+
+impl DeviceArgs {
+    /// Sets the thread count and resolves the device (a missing GPU is an error).
+    pub fn apply(&self) -> anyhow::Result<tch::Device> {
+        if let Some(n) = self.threads {
+            tch::set_num_threads(n.max(1));
+        }
+        Ok(segdoom_policy::parse_device(&self.device)?)
+    }
+}
+
 /// Where a model comes from.
 #[derive(Debug, clap::Args)]
 pub struct ModelArgs {
@@ -43,20 +64,13 @@ pub struct ModelArgs {
     /// The backbone of a torchvision export (segdoom files carry theirs).
     #[arg(long, value_enum)]
     backbone: Option<Backbone>,
-    /// cpu, cuda, cuda:N or auto.
-    #[arg(long, default_value = "auto")]
-    device: String,
-    /// libtorch CPU threads [default: libtorch's].
-    #[arg(long)]
-    threads: Option<i32>,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 impl ModelArgs {
     fn load(&self) -> anyhow::Result<Segmenter> {
-        if let Some(n) = self.threads {
-            tch::set_num_threads(n);
-        }
-        let device = segdoom_policy::parse_device(&self.device)?;
+        let device = self.device.apply()?;
         let path = if self.model.is_dir() { self.model.join("best.safetensors") } else { self.model.clone() };
         let path = if path.exists() || !self.model.is_dir() { path } else { self.model.join("model.safetensors") };
         Ok(Segmenter::load(&path, self.backbone.map(ModelSpec::new), device)?)
@@ -114,12 +128,8 @@ pub struct TrainArgs {
     /// e.g. pretrained ones you converted, or a segdoom model).
     #[arg(long, value_name = "FILE")]
     init: Option<PathBuf>,
-    /// cpu, cuda, cuda:N or auto.
-    #[arg(long, default_value = "auto")]
-    device: String,
-    /// libtorch CPU threads [default: libtorch's].
-    #[arg(long)]
-    threads: Option<i32>,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Print the final report as JSON.
     #[arg(long)]
     json: bool,
@@ -171,10 +181,7 @@ pub fn segmenter(command: SegmenterCommand) -> anyhow::Result<()> {
 }
 
 fn train_cmd(a: TrainArgs) -> anyhow::Result<()> {
-    if let Some(n) = a.threads {
-        tch::set_num_threads(n);
-    }
-    let device = segdoom_policy::parse_device(&a.device)?;
+    let device = a.device.apply()?;
     let data = open_data(&a.data)?;
     let options = TrainOptions {
         spec: ModelSpec {

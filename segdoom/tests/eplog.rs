@@ -7,7 +7,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -15,24 +15,8 @@ use segdoom_eplog::read::LogFile;
 use segdoom_proto::v1::EpisodeSummary;
 use zenoh::Wait;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_segdoom"));
-    c.env_clear();
-    c
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
-
-fn free_endpoint() -> String {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    format!("tcp/127.0.0.1:{port}")
-}
-
-fn maps() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom").canonicalize().unwrap()
-}
+mod common;
+use common::{bin, free_endpoint, maps, text};
 
 /// (key, payload) pairs a subscriber saw.
 type Received = Arc<Mutex<Vec<(String, Vec<u8>)>>>;

@@ -1,8 +1,9 @@
 //! The segmentation service end to end, with real parts: frames of real Map 1
-//! deathmatches recorded by `segdoom eval --record`, DeepLabV3
-//! (MobileNetV3-Large) trained on them by `segdoom segmenter train` and scored
-//! on frames of other games by `segdoom segmenter eval`; `segdoom segmenter
-//! serve` answering real actors with `ss_source = "model"` over loopback zenoh.
+//! deathmatches recorded by `segdoom eval --record`, DeepLabV3 (the small
+//! backbone) trained on them by `segdoom segmenter train` and scored on frames
+//! of another game by `segdoom segmenter eval`; `segdoom segmenter serve` (a
+//! converted torchvision MobileNetV3-Large model) answering real actors with
+//! `ss_source = "model"` over loopback zenoh.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
@@ -15,24 +16,8 @@ use prost::Message;
 use segdoom_proto::v1::{EpisodeSummary, SegmentReply, SegmentRequest};
 use zenoh::Wait;
 
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_segdoom"));
-    c.env_clear();
-    c
-}
-
-fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
-}
-
-fn free_endpoint() -> String {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    format!("tcp/127.0.0.1:{port}")
-}
-
-fn maps() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom").canonicalize().unwrap()
-}
+mod common;
+use common::{bin, free_endpoint, maps, text};
 
 fn game_section(timeout: u32) -> String {
     let m = maps();
@@ -277,11 +262,27 @@ fn an_actor_without_a_service_says_what_to_start() {
     let dir = tempfile::tempdir().unwrap();
     let ep = free_endpoint();
     let config = actor_config(dir.path(), "lonely", "nosegmenter", 0.3);
-    let out = bin()
+    // Output to a file, not a pipe: the test waits for the actor, not for
+    // every process that might inherit its stdout (an engine it orphaned
+    // once did, and a pipe would have hung here).
+    let log = dir.path().join("lonely.log");
+    let file = std::fs::File::create(&log).unwrap();
+    let mut actor = bin()
         .args(["actor", "--config", config.to_str().unwrap(), "--steps", "5"])
         .args(["--listen", &ep, "--no-multicast-scouting"])
-        .output()
+        .stdout(Stdio::from(file.try_clone().unwrap()))
+        .stderr(Stdio::from(file))
+        .spawn()
         .unwrap();
-    assert!(!out.status.success());
-    assert!(text(&out).contains("segmenter serve"), "{}", text(&out));
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let status = loop {
+        if let Some(status) = actor.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the actor did not give up");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let out = std::fs::read_to_string(&log).unwrap();
+    assert!(!status.success());
+    assert!(out.contains("segmenter serve"), "{out}");
 }

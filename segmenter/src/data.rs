@@ -191,29 +191,9 @@ fn show(files: &[PathBuf]) -> String {
     format!("{}{more}", names.join(", "))
 }
 
-/// SplitMix64: a small seeded generator for shuffles (no dependency for it).
-#[derive(Debug, Clone)]
-pub struct SplitMix(u64);
-
-impl SplitMix {
-    /// Seeded.
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-
-    /// The next value.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-}
-
-/// Fisher-Yates with [`SplitMix`].
+/// Fisher-Yates with the policy crate's SplitMix64.
 pub fn shuffle<T>(items: &mut [T], seed: u64) {
-    let mut rng = SplitMix::new(seed);
+    let mut rng = segdoom_policy::SplitMix64(seed);
     for i in (1..items.len()).rev() {
         let j = (rng.next_u64() % (i as u64 + 1)) as usize;
         items.swap(i, j);

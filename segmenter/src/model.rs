@@ -527,12 +527,20 @@ impl Segmenter {
     /// (`num_batches_tracked` and `aux_classifier.*` are ignored).
     pub fn load(path: &Path, fallback: Option<ModelSpec>, device: Device) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::Io(format!("{}: {e}", path.display())))?;
-        Self::from_bytes(&bytes, fallback, device).map_err(|e| Error::Weights(format!("{}: {e}", path.display())))
+        Self::from_bytes(&bytes, fallback, device).map_err(|e| match e {
+            Error::Weights(m) => Error::Weights(format!("{}: {m}", path.display())),
+            other => other,
+        })
     }
 
     /// [`Segmenter::load`] from the file's bytes.
     pub fn from_bytes(bytes: &[u8], fallback: Option<ModelSpec>, device: Device) -> Result<Self> {
-        let werr = |e: segdoom_policy::Error| Error::Weights(e.to_string());
+        let werr = |e: segdoom_policy::Error| match e {
+            segdoom_policy::Error::Weights(m) => {
+                Error::Weights(format!("{m} (a model of another backbone, or not a model file?)"))
+            }
+            other => Error::Weights(other.to_string()),
+        };
         let spec = match segdoom_policy::weights::safetensors_metadata(bytes, SPEC_KEY).map_err(werr)? {
             Some(json) => serde_json::from_str(&json).map_err(|e| Error::Weights(format!("{SPEC_KEY}: {e}")))?,
             None => fallback.ok_or_else(|| {

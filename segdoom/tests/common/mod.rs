@@ -1,0 +1,30 @@
+//! Helpers shared by the `segdoom` binary's integration tests.
+
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// The built `segdoom` binary with an empty environment (what a user's
+/// installed binary must cope with).
+pub fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_segdoom"));
+    c.env_clear();
+    c
+}
+
+/// stdout and stderr of a finished command, for failure messages.
+pub fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// A loopback TCP endpoint on a free port.
+pub fn free_endpoint() -> String {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    format!("tcp/127.0.0.1:{port}")
+}
+
+/// The thesis maps beside the checkout.
+pub fn maps() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom").canonicalize().unwrap()
+}
