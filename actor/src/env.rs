@@ -53,7 +53,8 @@ pub struct DoomEnvConfig {
     /// episode summaries then carry the online mIoU against the ground truth).
     pub ss_source: SsSource,
     /// With `ss_source = "model"`: seconds to wait for a mask before asking
-    /// again (three tries, then the step fails).
+    /// again. After three tries the step fails, and like any failed step
+    /// that restarts the engine and drops the episode (`max_restarts`).
     pub segment_timeout_s: f64,
     /// The service's client (set by the actor service, not from configs).
     #[serde(skip)]

@@ -93,8 +93,10 @@ impl SegmentClient {
                 .map_err(|e| Error::Bus(e.to_string()))?;
             while let Ok(reply) = replies.recv() {
                 let Ok(sample) = reply.result() else { continue };
-                let r = segdoom_proto::decode::<SegmentReply>(&sample.payload().to_bytes())
-                    .map_err(|e| Error::Segment(format!("an undecodable reply: {e}")))?;
+                let Ok(r) = segdoom_proto::decode::<SegmentReply>(&sample.payload().to_bytes()) else {
+                    tracing::warn!(key = %self.key, "an undecodable segment reply; waiting for another");
+                    continue;
+                };
                 if r.request_id != request_id {
                     continue;
                 }
@@ -127,6 +129,10 @@ fn mask_of(r: &SegmentReply, height: u32, width: u32) -> Result<Vec<u8>> {
     let [m] = r.masks.as_slice() else {
         return Err(Error::Segment(format!("{} masks for one frame", r.masks.len())));
     };
+    let classes = segdoom_common::classes::NUM_CLASSES as u32;
+    if !(1..=classes).contains(&m.num_classes) {
+        return Err(Error::Segment(format!("a mask of {} classes; segdoom has {classes}", m.num_classes)));
+    }
     if (m.height, m.width, m.channels) != (height, width, 1) {
         return Err(Error::Segment(format!(
             "a {}x{}x{} mask for a {width}x{height} frame",

@@ -143,13 +143,14 @@ fn service_row(
         max_requests: Some((clients * requests_each) as u64),
     };
     let (_trigger, shutdown) = Shutdown::new();
+    let key = segdoom_common::keys::segment(&run)?;
     let rgb: Vec<u8> = (0..(HEIGHT * WIDTH * 3) as usize).map(|i| (i * 31 % 251) as u8).collect();
     let frame = segdoom_codec::encode_image(segdoom_codec::ImageCodec::Lz4, &rgb, HEIGHT, WIDTH, 3)?;
     // The model is not Sync: the service runs here, the clients in threads.
     let report = std::thread::scope(|s| -> anyhow::Result<ServeReport> {
         let mut workers = Vec::new();
         for c in 0..clients {
-            let (client, frame) = (&client, frame.clone());
+            let (client, frame, key) = (&client, frame.clone(), key.clone());
             workers.push(s.spawn(move || -> anyhow::Result<()> {
                 // The service declares its queryable first.
                 std::thread::sleep(Duration::from_millis(500));
@@ -157,7 +158,7 @@ fn service_row(
                     let req =
                         SegmentRequest { actor_id: format!("c{c}"), request_id: r as u64, rgb: vec![frame.clone()] };
                     let replies = client
-                        .get("segdoom/bench-segmenter/segment")
+                        .get(&key)
                         .payload(req.encode_to_vec())
                         .timeout(Duration::from_secs(120))
                         .wait()
@@ -216,7 +217,7 @@ fn actor_row(args: &SegmenterBenchArgs, model: &Segmenter, source: SsSource) -> 
     let miou: std::sync::Arc<std::sync::Mutex<Vec<f64>>> = Default::default();
     let seen = miou.clone();
     let _sub = server
-        .declare_subscriber(format!("segdoom/{run}/episode/**"))
+        .declare_subscriber(segdoom_common::keys::episode_all(&serve_config.run)?)
         .callback(move |s| {
             if let Ok(e) = segdoom_proto::decode::<segdoom_proto::v1::EpisodeSummary>(&s.payload().to_bytes())
                 && let Some(m) = e.online_miou
@@ -262,7 +263,7 @@ pub fn segmenter(args: SegmenterBenchArgs) -> anyhow::Result<()> {
     let mut forward: Vec<ForwardRow> = Vec::new();
     for &b in &args.batches {
         let rate = forward_rate(&model, b.max(1), args.seconds);
-        let base = forward.first().map_or(rate, |r| r.frames_per_second);
+        let base = forward.iter().find(|r| r.batch == 1).or(forward.first()).map_or(rate, |r| r.frames_per_second);
         tracing::info!(batch = b, frames_per_second = format!("{rate:.1}"), "forward pass");
         forward.push(ForwardRow {
             batch: b,
@@ -278,7 +279,7 @@ pub fn segmenter(args: SegmenterBenchArgs) -> anyhow::Result<()> {
         let rate = forward.iter().find(|r| r.batch == c).map_or(10.0, |r| r.frames_per_second);
         let each = ((rate * args.seconds) as usize / c.max(1)).clamp(3, 400);
         let r = service_row(&model, c.max(1), max_batch, each).context("the service measurement")?;
-        let fps = r.frames as f64 / r.seconds.max(1e-9);
+        let fps = r.frames as f64 / r.busy_seconds.max(1e-9);
         let base = service.first().map_or(fps, |s| s.frames_per_second);
         tracing::info!(clients = c, frames_per_second = format!("{fps:.1}"), mean_batch = r.mean_batch, "service");
         service.push(ServiceRow {

@@ -57,7 +57,8 @@ impl DeviceArgs {
 #[derive(Debug, clap::Args)]
 pub struct ModelArgs {
     /// A model file: `model.safetensors`/`best.safetensors` of a training run
-    /// (or the run directory itself: its best model), or a torchvision export
+    /// (or the run directory itself: its `best.safetensors`, else its
+    /// `model.safetensors`), or a torchvision export
     /// (python/segmenter/export_torchvision.py) with --backbone.
     #[arg(long, value_name = "FILE|DIR")]
     model: PathBuf,
@@ -88,7 +89,9 @@ pub struct TrainArgs {
     /// Output directory (models, metrics.csv, tb/, checkpoint/).
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
-    /// Continue the run in --out from its checkpoint.
+    /// Continue the run in --out from its checkpoint, with the options it
+    /// started with (all training flags but --max-minutes are ignored) on
+    /// the same --data.
     #[arg(long)]
     resume: bool,
     /// Backbone (thesis: resnet101; mobilenet_v3_large is torchvision's light

@@ -6,6 +6,7 @@
 
 use std::path::PathBuf;
 
+use segdoom_common::classes::NUM_CLASSES;
 use segdoom_proto::v1::{CaptureFrame, EncodedFrame};
 use tch::{Kind, Tensor};
 
@@ -67,11 +68,7 @@ impl Dataset {
             for m in log.of_type("segdoom.v1.CaptureFrame") {
                 let frame: CaptureFrame = m.decode().map_err(|e| Error::Data(format!("{}: {e}", f.display())))?;
                 match (frame.rgb, frame.ss) {
-                    (Some(rgb), Some(ss))
-                        if rgb.channels == 3
-                            && ss.channels == 1
-                            && (rgb.height, rgb.width) == (ss.height, ss.width) =>
-                    {
+                    (Some(rgb), Some(ss)) if usable(&rgb, &ss) => {
                         samples.push(Sample {
                             rgb,
                             ss,
@@ -92,8 +89,15 @@ impl Dataset {
         })
     }
 
-    /// A dataset of `samples` (sorted into episode and step order).
+    /// A dataset of `samples` (sorted into episode and step order); frames
+    /// that are not an RGB image with a mask of its size and the 13 classes
+    /// are an error.
     pub fn from_samples(mut samples: Vec<Sample>) -> Result<Self> {
+        if let Some(bad) = samples.iter().position(|s| !usable(&s.rgb, &s.ss)) {
+            return Err(Error::Data(format!(
+                "frame {bad} is not an RGB image with a mask of its size and at most {NUM_CLASSES} classes"
+            )));
+        }
         let Some(first) = samples.first() else {
             return Err(Error::Data(
                 "no capture frame holds both RGB and the ground-truth mask: record with `segdoom recorder \
@@ -182,6 +186,17 @@ impl Dataset {
     }
 }
 
+/// An RGB frame with a mask of the same size over at most the 13 classes,
+/// big enough to segment (ids past the table would crash the loss).
+fn usable(rgb: &EncodedFrame, ss: &EncodedFrame) -> bool {
+    rgb.channels == 3
+        && ss.channels == 1
+        && (rgb.height, rgb.width) == (ss.height, ss.width)
+        && rgb.height >= crate::serve::MIN_SIDE
+        && rgb.width >= crate::serve::MIN_SIDE
+        && (1..=NUM_CLASSES as u32).contains(&ss.num_classes)
+}
+
 /// Consecutive frames that go to the same side of the split.
 pub const SPLIT_BLOCK: usize = 50;
 
@@ -191,13 +206,11 @@ fn show(files: &[PathBuf]) -> String {
     format!("{}{more}", names.join(", "))
 }
 
-/// Fisher-Yates with the policy crate's SplitMix64.
-pub fn shuffle<T>(items: &mut [T], seed: u64) {
-    let mut rng = segdoom_policy::SplitMix64(seed);
-    for i in (1..items.len()).rev() {
-        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
-        items.swap(i, j);
-    }
+/// Shuffles `items` in place with the learner's seeded permutation (so one
+/// Fisher-Yates serves both).
+pub fn shuffle<T: Clone>(items: &mut Vec<T>, seed: u64) {
+    let order = segdoom_learner::update::permutation(items.len(), &mut segdoom_policy::SplitMix64(seed));
+    *items = order.into_iter().map(|k| items[k].clone()).collect();
 }
 
 #[cfg(test)]
@@ -206,7 +219,7 @@ mod tests {
     use segdoom_codec::{ImageCodec, MaskCodec, MaskShape, encode_image, encode_mask};
 
     fn sample(episode: u64, step: u32, value: u8) -> Sample {
-        let (h, w) = (6u32, 4u32);
+        let (h, w) = (18u32, 16u32);
         let rgb = vec![value; (h * w * 3) as usize];
         let mask = vec![value % 13; (h * w) as usize];
         Sample {
@@ -236,15 +249,23 @@ mod tests {
     fn batches_decode_and_bad_sets_are_errors() {
         let d = Dataset::from_samples(vec![sample(0, 1, 5), sample(0, 0, 3)]).unwrap();
         let (rgb, ss) = d.batch(&[0, 1]).unwrap();
-        assert_eq!(rgb.size(), [2, 6, 4, 3]);
-        assert_eq!(ss.size(), [2, 6, 4]);
+        assert_eq!(rgb.size(), [2, 18, 16, 3]);
+        assert_eq!(ss.size(), [2, 18, 16]);
         // Sorted by step: frame 0 is the step-0 one (value 3).
         assert_eq!(i64::try_from(ss.get(0).get(0).get(0)).unwrap(), 3);
-        assert_eq!(i64::try_from(rgb.get(1).get(5).get(3).get(2)).unwrap(), 5);
+        assert_eq!(i64::try_from(rgb.get(1).get(17).get(15).get(2)).unwrap(), 5);
         assert!(d.batch(&[2]).is_err());
         assert!(Dataset::from_samples(Vec::new()).unwrap_err().to_string().contains("segdoom replay dataset"));
         let mut odd = sample(0, 2, 1);
-        odd.rgb = encode_image(ImageCodec::Lz4, &[0; 2 * 2 * 3], 2, 2, 3).unwrap();
+        odd.rgb = encode_image(ImageCodec::Lz4, &[0; 20 * 20 * 3], 20, 20, 3).unwrap();
+        odd.ss = encode_mask(MaskCodec::DEFAULT, &[0; 20 * 20], MaskShape::new(20, 20), 13).unwrap();
         assert!(Dataset::from_samples(vec![sample(0, 1, 5), odd]).unwrap_err().to_string().contains("two sizes"));
+        // A mask that is not the frame's size, or declares more classes, is refused.
+        let mut mismatched = sample(0, 3, 1);
+        mismatched.ss = encode_mask(MaskCodec::DEFAULT, &[0; 20 * 20], MaskShape::new(20, 20), 13).unwrap();
+        assert!(Dataset::from_samples(vec![mismatched]).is_err());
+        let mut many = sample(0, 4, 1);
+        many.ss = encode_mask(MaskCodec::DEFAULT, &[20; 18 * 16], MaskShape::new(18, 16), 40).unwrap();
+        assert!(Dataset::from_samples(vec![many]).is_err());
     }
 }

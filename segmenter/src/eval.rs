@@ -65,7 +65,9 @@ impl IouRow {
 
     /// The thesis' Map 1 row (DeepLabV3 ResNet-101, 20 epochs on ~247k
     /// frames, measured on 20 episodes of live play; thesis table "IoU and
-    /// mIoU measurement of the SS model").
+    /// mIoU measurement of the SS model"), as printed there. Its per-class
+    /// values average 0.672, not its 0.846: the original code's mIoU was
+    /// not the mean of these (DESIGN.md: its logs scored class 0 only).
     pub fn thesis_map1() -> Self {
         let v = [0.994, 0.979, 0.657, 0.703, 0.326, 0.380, 0.294, 0.667, 0.552, 0.676, 0.803, 0.753, 0.957];
         Self {

@@ -4,7 +4,7 @@
 //! # Layout
 //! - [`model`]: DeepLabV3 with a dilated ResNet-50/101 or MobileNetV3-Large
 //!   backbone, laid out as torchvision's `deeplabv3_*` so their state dicts
-//!   load by name; the input pipeline (rows above the status bar, ImageNet
+//!   load by name, or segdoom's `small` backbone for CPUs; the input pipeline (rows above the status bar, ImageNet
 //!   mean/std) and mask prediction.
 //! - [`data`]: datasets of RGB frames with ground-truth masks read from
 //!   episode logs, kept encoded until a batch needs them, and the 90/10 split.

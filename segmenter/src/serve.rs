@@ -29,6 +29,10 @@ use crate::{Error, Result};
 
 /// The largest frame side a request may carry.
 pub const MAX_SIDE: u32 = 2048;
+/// The smallest (a model needs a few rows above the status bar).
+pub const MIN_SIDE: u32 = 16;
+/// Frames one request may carry.
+pub const MAX_FRAMES: usize = 256;
 
 /// How the service batches and reports.
 #[derive(Debug, Clone)]
@@ -80,6 +84,8 @@ pub struct ServeReport {
     pub latency_ms: LatencyMs,
     /// Seconds served.
     pub seconds: f64,
+    /// Seconds from the first request's arrival to the last reply.
+    pub busy_seconds: f64,
 }
 
 /// Latency percentiles in ms.
@@ -116,13 +122,17 @@ pub fn decode_request(bytes: &[u8]) -> std::result::Result<(SegmentRequest, Fram
     if req.rgb.is_empty() {
         return Err((id, "the request holds no frames".into()));
     }
+    if req.rgb.len() > MAX_FRAMES {
+        return Err((id, format!("{} frames in one request: send at most {MAX_FRAMES}", req.rgb.len())));
+    }
     let mut frames = Vec::with_capacity(req.rgb.len());
     for (i, f) in req.rgb.iter().enumerate() {
-        if f.channels != 3 || f.height == 0 || f.width == 0 || f.height > MAX_SIDE || f.width > MAX_SIDE {
+        let side = MIN_SIDE..=MAX_SIDE;
+        if f.channels != 3 || !side.contains(&f.height) || !side.contains(&f.width) {
             return Err((
                 id,
                 format!(
-                    "frame {i} is {}x{}x{}: send RGB frames (3 channels) of at most {MAX_SIDE} a side",
+                    "frame {i} is {}x{}x{}: send RGB frames (3 channels) of {MIN_SIDE} to {MAX_SIDE} a side",
                     f.width, f.height, f.channels
                 ),
             ));
@@ -158,7 +168,7 @@ pub fn serve(
     let errors = Arc::new(AtomicUsize::new(0));
     let key = keys::segment(&config.run).map_err(bus)?;
     let (queue, failed) = (depth.clone(), errors.clone());
-    let _queryable = session
+    let queryable = session
         .declare_queryable(key.clone())
         .callback(move |query| {
             let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
@@ -197,6 +207,7 @@ pub fn serve(
     let mut latencies: Vec<f64> = Vec::new();
     let mut window: Vec<f64> = Vec::new();
     let mut last_stats = Instant::now();
+    let mut first_request: Option<Instant> = None;
     let max_batch = config.max_batch.max(1);
     while !shutdown.is_triggered() && config.max_requests.is_none_or(|m| report.requests < m) {
         if last_stats.elapsed().as_secs_f64() >= config.stats_interval_s {
@@ -211,6 +222,7 @@ pub fn serve(
             Err(RecvTimeoutError::Disconnected) => break,
         };
         let deadline = first.received + config.max_wait;
+        let first_arrival = *first_request.get_or_insert(first.received);
         let mut frames = first.frames.len();
         let mut batch = vec![first];
         while frames < max_batch {
@@ -230,10 +242,19 @@ pub fn serve(
             latencies.push(ms);
             window.push(ms);
         })?;
+        report.busy_seconds = first_arrival.elapsed().as_secs_f64();
         report.batches += passes.len() as u64;
         for n in passes {
             report.largest_batch = report.largest_batch.max(n);
         }
+    }
+    // No new requests, then an answer for every one still waiting: an actor
+    // hears "stopping" instead of timing out on silence.
+    drop(queryable);
+    while let Ok(p) = rx.try_recv() {
+        let stopping =
+            SegmentReply { request_id: p.request_id, error: "the service is stopping".into(), ..Default::default() };
+        reply(&p.query, &stopping);
     }
     report.errors = errors.load(Ordering::SeqCst) as u64;
     report.seconds = started.elapsed().as_secs_f64();
@@ -350,15 +371,21 @@ mod tests {
         let mask = encode_image(ImageCodec::Lz4, &[0; 8], 2, 4, 1).unwrap();
         let one_channel = SegmentRequest { request_id: 5, rgb: vec![mask], ..Default::default() }.encode_to_vec();
         assert!(decode_request(&one_channel).unwrap_err().1.contains("3 channels"));
-        let mut lying = encode_image(ImageCodec::Lz4, &[7; 24], 2, 4, 3).unwrap();
+        let small = encode_image(ImageCodec::Lz4, &[7; 24], 2, 4, 3).unwrap();
+        let tiny = SegmentRequest { request_id: 8, rgb: vec![small], ..Default::default() };
+        assert!(decode_request(&tiny.encode_to_vec()).unwrap_err().1.contains("16 to 2048"), "too small to segment");
+        let rgb = vec![7u8; 16 * 20 * 3];
+        let mut lying = encode_image(ImageCodec::Lz4, &rgb, 16, 20, 3).unwrap();
         lying.height = 200;
         let bad = SegmentRequest { request_id: 6, rgb: vec![lying], ..Default::default() }.encode_to_vec();
         assert_eq!(decode_request(&bad).unwrap_err().0, 6);
-        let good = encode_image(ImageCodec::Lz4, &[7; 24], 2, 4, 3).unwrap();
-        let ok = SegmentRequest { request_id: 7, rgb: vec![good], ..Default::default() }.encode_to_vec();
+        let good = encode_image(ImageCodec::Lz4, &rgb, 16, 20, 3).unwrap();
+        let ok = SegmentRequest { request_id: 7, rgb: vec![good.clone()], ..Default::default() }.encode_to_vec();
         let (req, frames) = decode_request(&ok).unwrap();
-        assert_eq!((req.request_id, frames.len(), frames[0].0, frames[0].1), (7, 1, 2, 4));
-        assert_eq!(frames[0].2, vec![7; 24]);
+        assert_eq!((req.request_id, frames.len(), frames[0].0, frames[0].1), (7, 1, 16, 20));
+        assert_eq!(frames[0].2, rgb);
+        let flood = SegmentRequest { request_id: 9, rgb: vec![good; MAX_FRAMES + 1], ..Default::default() };
+        assert!(decode_request(&flood.encode_to_vec()).unwrap_err().1.contains("at most"));
     }
 
     #[test]

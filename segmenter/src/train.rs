@@ -7,7 +7,8 @@
 //! their spec), `best.safetensors` (the best held-out mIoU so far),
 //! `metrics.csv` (one row per epoch), TensorBoard events under `tb/`, and
 //! `checkpoint/` (weights, Adam's moments, counters) that `resume` continues
-//! from exactly where it stopped, mid-epoch included.
+//! from where it stopped, mid-epoch included, on the same batches in the
+//! same order (dropout's random draws are not restored).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -78,7 +79,10 @@ impl TrainOptions {
             return bad(format!("learning rates must be positive (lr {}, lr_end {})", self.lr, self.lr_end));
         }
         if !(0.0..0.9).contains(&self.val_fraction) {
-            return bad(format!("val_fraction = {}: hold out 0 to 0.9 of the frames (thesis: 0.1)", self.val_fraction));
+            return bad(format!(
+                "val_fraction = {}: hold out at least 0 and less than 0.9 of the frames (thesis: 0.1)",
+                self.val_fraction
+            ));
         }
         Ok(())
     }
@@ -104,6 +108,10 @@ pub struct TrainState {
     pub seconds: f64,
     /// The options the run started with.
     pub options: Option<TrainOptions>,
+    /// Frames of the dataset it trains on (a resume on other data would
+    /// move frames across the split).
+    #[serde(default)]
+    pub frames: usize,
 }
 
 /// What a progress bar shows.
@@ -168,6 +176,14 @@ pub fn train(
         let mut adam = Adam::with_eps(opts.lr, 1e-8);
         let named = Tensor::read_safetensors(ckpt.join("optimizer.safetensors")).map_err(Error::Torch)?;
         adam.load_state(named, device).map_err(|e| Error::Io(e.to_string()))?;
+        if state.frames != 0 && state.frames != data.len() {
+            return Err(Error::Config(format!(
+                "the run in {} trained on {} frames, --data has {}: resume on the same recordings",
+                out.display(),
+                state.frames,
+                data.len()
+            )));
+        }
         tracing::info!(epoch = state.epoch, step = state.step, "resuming");
         (model, adam, state, opts)
     } else {
@@ -182,7 +198,7 @@ pub fn train(
             Some(p) => Segmenter::load(p, Some(options.spec.clone()), device)?,
             None => Segmenter::new(options.spec.clone(), device),
         };
-        let state = TrainState { options: Some(options.clone()), ..TrainState::default() };
+        let state = TrainState { options: Some(options.clone()), frames: data.len(), ..TrainState::default() };
         // PyTorch's default eps: the thesis trained with torch.optim.Adam.
         (model, Adam::with_eps(options.lr, 1e-8), state, options.clone())
     };
@@ -330,7 +346,7 @@ fn epoch_metrics(
         let classes: Vec<String> = CLASS_NAMES.iter().map(|c| format!("iou_{c}")).collect();
         writeln!(f, "epoch,step,seconds,train_loss,val_miou,{}", classes.join(",")).map_err(io(&path))?;
     }
-    let iou = val.map(Confusion::iou).unwrap_or([f64::NAN; 13]);
+    let iou = val.map(Confusion::iou).unwrap_or([f64::NAN; segdoom_common::classes::NUM_CLASSES]);
     let miou = val.map_or(f64::NAN, Confusion::miou);
     let cells: Vec<String> = iou.iter().map(|v| format!("{v:.4}")).collect();
     writeln!(f, "{},{},{:.1},{loss:.5},{miou:.4},{}", state.epoch, state.step, state.seconds, cells.join(","))
@@ -356,7 +372,8 @@ fn checkpoint(out: &Path, model: &Segmenter, adam: &Adam, state: &TrainState) ->
     std::fs::rename(&tmp, d.join("optimizer.safetensors")).map_err(io(&d))?;
     model.save(&out.join("model.safetensors"))?;
     let json = serde_json::to_vec_pretty(state).map_err(|e| Error::Io(e.to_string()))?;
-    // The state goes last, so a checkpoint it names is complete.
+    // Each file is replaced whole; a crash between them can pair newer
+    // weights with the previous counters (at most one epoch's steps again).
     write_atomic(&d.join("state.json"), &json)
 }
 
