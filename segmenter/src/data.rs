@@ -265,7 +265,7 @@ mod tests {
         mismatched.ss = encode_mask(MaskCodec::DEFAULT, &[0; 20 * 20], MaskShape::new(20, 20), 13).unwrap();
         assert!(Dataset::from_samples(vec![mismatched]).is_err());
         let mut many = sample(0, 4, 1);
-        many.ss = encode_mask(MaskCodec::DEFAULT, &[20; 18 * 16], MaskShape::new(18, 16), 40).unwrap();
+        many.ss.num_classes = 40;
         assert!(Dataset::from_samples(vec![many]).is_err());
     }
 }
