@@ -91,6 +91,40 @@ pub fn decode_frame(frame: &EncodedFrame, out: &mut [u8]) -> Result<FrameKind> {
     Ok(kind)
 }
 
+/// Value [`append_spans`] gives a span of pixels equal to the pixel above
+/// (class 0 in the first row).
+pub const COPY_ABOVE: i16 = -1;
+
+/// Appends the spans of a mask frame to `values` and `lengths` (a copy of
+/// the pixel above as [`COPY_ABOVE`]), after the same checks as
+/// [`decode_frame`], so a device can rebuild the pixels with
+/// `repeat_interleave` from a few hundred bytes instead of receiving them
+/// all. `Ok(false)`, with nothing appended, for codecs that have no span
+/// form (the caller decodes those on the host). On error, nothing is
+/// appended either.
+pub fn append_spans(frame: &EncodedFrame, values: &mut Vec<i16>, lengths: &mut Vec<i64>) -> Result<bool> {
+    let kind = FrameKind::of(frame)?;
+    let pixels = checked_frame_bytes(frame.height, frame.width, frame.channels)?;
+    if kind != FrameKind::Mask(MaskCodec::Segv1) {
+        return Ok(false);
+    }
+    let (v0, l0) = (values.len(), lengths.len());
+    let walked = crate::segv1::for_each_span(&frame.data, frame.width as usize, frame.num_classes, pixels, |span| {
+        let (v, len) = match span {
+            crate::segv1::Span::Copy(len) => (COPY_ABOVE, len),
+            crate::segv1::Span::Run(v, len) => (i16::from(v), len),
+        };
+        values.push(v);
+        lengths.push(len as i64);
+    });
+    if let Err(e) = walked {
+        values.truncate(v0);
+        lengths.truncate(l0);
+        return Err(e);
+    }
+    Ok(true)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -117,5 +151,36 @@ mod tests {
         assert!(matches!(FrameKind::of(&lz4_mask), Err(CodecError::UnsupportedCodec(_))));
         lz4_mask.codec = 99;
         assert!(matches!(FrameKind::of(&lz4_mask), Err(CodecError::UnsupportedCodec(_))));
+    }
+
+    #[test]
+    fn spans_rebuild_the_mask() {
+        // Vertical stripes with a sloped edge: copies of the row above,
+        // copies longer than a row, and literal runs.
+        let (h, w) = (6usize, 10usize);
+        let mask: Vec<u8> = (0..h * w).map(|p| u8::from(p % w >= 3 + p / w / 2) * 4 + u8::from(p / w == 5)).collect();
+        let f = encode_mask(MaskCodec::Segv1, &mask, MaskShape::new(h as u32, w as u32), 13).expect("encode");
+        let (mut values, mut lengths) = (vec![7], vec![1]);
+        assert!(append_spans(&f, &mut values, &mut lengths).expect("spans"));
+        assert_eq!((values[0], lengths[0]), (7, 1), "appends after what is there");
+        assert!(values.contains(&COPY_ABOVE), "{values:?}");
+        // Expand on the host the way the device does: a copy takes the pixel above.
+        let mut out = Vec::new();
+        for (&v, &l) in values[1..].iter().zip(&lengths[1..]) {
+            for _ in 0..l {
+                let p = out.len();
+                out.push(if v == COPY_ABOVE { if p < w { 0 } else { out[p - w] } } else { v as u8 });
+            }
+        }
+        assert_eq!(out, mask);
+        // A damaged frame appends nothing; other codecs have no span form.
+        let mut cut = f.clone();
+        cut.data = cut.data.slice(..cut.data.len() - 1);
+        let n = values.len();
+        assert!(append_spans(&cut, &mut values, &mut lengths).is_err());
+        assert_eq!((values.len(), lengths.len()), (n, n));
+        let raw = encode_mask(MaskCodec::Raw, &mask, MaskShape::new(h as u32, w as u32), 13).expect("encode");
+        assert!(!append_spans(&raw, &mut values, &mut lengths).expect("raw"));
+        assert_eq!(values.len(), n);
     }
 }

@@ -34,7 +34,7 @@ pub mod rle;
 pub mod segv1;
 mod varint;
 
-pub use frame::{FrameKind, decode_frame, encode_image, encode_mask};
+pub use frame::{COPY_ABOVE, FrameKind, append_spans, decode_frame, encode_image, encode_mask};
 pub use image::ImageCodec;
 
 /// Largest frame a decoder accepts, in bytes (64 MiB: a 4096x4096 RGB image is

@@ -193,12 +193,25 @@ fn read_varint(data: &[u8], i: &mut usize, width: usize, n: usize) -> Result<u64
     })
 }
 
-/// Decodes into `out` (exactly the frame's pixels).
-pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]) -> Result<()> {
+/// A stretch of the frame as the stream describes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Span {
+    /// `len` pixels equal to their prediction (the pixel above; 0 in row 0).
+    Copy(usize),
+    /// `len` pixels of class `value`.
+    Run(u8, usize),
+}
+
+/// Walks the stream of a frame of `n` pixels, checking it whole, and calls
+/// `f` with each span in order; on success the spans sum to exactly `n` (on
+/// error `f` may have seen the spans before the fault). This is the one
+/// parser: the host decoder fills pixels from it, and device-side decoding
+/// (`segdoom_policy::obs::MaskDecode::Device`, through
+/// [`crate::append_spans`]) ships the spans instead.
+pub fn for_each_span(data: &[u8], width: usize, num_classes: u32, n: usize, mut f: impl FnMut(Span)) -> Result<()> {
     if num_classes > 16 {
         return Err(CodecError::Classes { codec: CODEC, num_classes, why: "values are packed in 4 bits" });
     }
-    let n = out.len();
     let over = |covered: u64| CodecError::RunsDoNotSum { codec: CODEC, covered, expected: n as u64 };
     let mut pos = 0usize;
     let mut i = 0usize;
@@ -211,7 +224,9 @@ pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]
         if copy > (n - pos) as u64 {
             return Err(over(pos as u64 + copy));
         }
-        fill_predicted(out, width, pos, copy as usize);
+        if copy > 0 {
+            f(Span::Copy(copy as usize));
+        }
         pos += copy as usize;
         if pos == n {
             if head & 1 != 0 {
@@ -248,9 +263,8 @@ pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]
             if len > (n - pos) as u64 {
                 return Err(over(pos as u64 + len));
             }
-            let end = pos + len as usize;
-            out[pos..end].fill(value);
-            pos = end;
+            f(Span::Run(value, len as usize));
+            pos += len as usize;
         }
         if pos == n {
             if i != data.len() {
@@ -259,6 +273,21 @@ pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]
             return Ok(());
         }
     }
+}
+
+/// Decodes into `out` (exactly the frame's pixels).
+pub(crate) fn decode(data: &[u8], width: usize, num_classes: u32, out: &mut [u8]) -> Result<()> {
+    let mut pos = 0usize;
+    for_each_span(data, width, num_classes, out.len(), |span| match span {
+        Span::Copy(len) => {
+            fill_predicted(out, width, pos, len);
+            pos += len;
+        }
+        Span::Run(value, len) => {
+            out[pos..pos + len].fill(value);
+            pos += len;
+        }
+    })
 }
 
 #[cfg(test)]

@@ -6,7 +6,7 @@
 //! batch into floats the way the thesis fed them: RGB / 255, and class ids as
 //! `id * 20 / 255` (the thesis scaled ids by 20 to spread them over 0..255).
 
-use segdoom_codec::{FrameKind, decode_frame};
+use segdoom_codec::{COPY_ABOVE, FrameKind, append_spans, decode_frame};
 use segdoom_proto::v1::EncodedFrame;
 use tch::{Device, Kind, Tensor};
 
@@ -108,34 +108,74 @@ pub fn decode_observation(
     Ok(())
 }
 
+/// Where masks are turned into pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MaskDecode {
+    /// On the host, straight into the batch buffer (the CPU default: the
+    /// pixels are already where the network reads them).
+    Host,
+    /// On the batch's device: the host only parses each frame into spans (a
+    /// few hundred bytes) and the device expands them with
+    /// `repeat_interleave` (the GPU default: ~1 % of the bytes cross the
+    /// bus). Codecs without a span form fall back to the host.
+    Device,
+}
+
+impl MaskDecode {
+    /// The default for a device: [`MaskDecode::Device`] on a GPU.
+    pub fn for_device(device: Device) -> Self {
+        if device.is_cuda() { Self::Device } else { Self::Host }
+    }
+}
+
 /// Decodes a batch of observations into the network's float input on
 /// `device`: RGB frames into one H x W x 3 slab that torch turns
 /// channels-first (vectorised, and on the GPU when `device` is one), masks
-/// straight into their planes.
+/// as [`MaskDecode::for_device`] picks.
 pub fn decode_batch<F: AsRef<[EncodedFrame]>>(spec: &NetworkSpec, batch: &[F], device: Device) -> Result<Tensor> {
+    decode_batch_at(spec, batch, device, MaskDecode::for_device(device))
+}
+
+/// [`decode_batch`] with the mask decoding chosen by the caller.
+pub fn decode_batch_at<F: AsRef<[EncodedFrame]>>(
+    spec: &NetworkSpec,
+    batch: &[F],
+    device: Device,
+    at: MaskDecode,
+) -> Result<Tensor> {
     let plane = (spec.height * spec.width) as usize;
     let layout = ss_channels(spec);
     let masks_per_obs = layout.iter().filter(|&&m| m).count();
     let has_rgb = masks_per_obs < layout.len();
     let n = batch.len();
     let mut rgb = vec![0u8; if has_rgb { n * plane * 3 } else { 0 }];
-    let mut masks = vec![0u8; n * plane * masks_per_obs];
+    let mut mask_frames = Vec::with_capacity(n * masks_per_obs);
     for (i, frames) in batch.iter().enumerate() {
         let frames = frames.as_ref();
         check_frames(spec, frames)?;
-        let mut m = 0;
         for f in frames {
-            let out = if f.channels == 1 {
-                m += 1;
-                &mut masks[((i * masks_per_obs) + m - 1) * plane..][..plane]
+            if f.channels == 1 {
+                mask_frames.push(f);
             } else {
-                &mut rgb[i * plane * 3..][..plane * 3]
-            };
-            decode_frame(f, out).map_err(|e| Error::Obs(e.to_string()))?;
+                decode_frame(f, &mut rgb[i * plane * 3..][..plane * 3]).map_err(|e| Error::Obs(e.to_string()))?;
+            }
         }
     }
     let (n, h, w) = (n as i64, i64::from(spec.height), i64::from(spec.width));
-    let masks = Tensor::from_slice(&masks).view([n, masks_per_obs as i64, h, w]).to_device(device);
+    let on_device = match at {
+        MaskDecode::Device => masks_from_spans(&mask_frames, h, w, device)?,
+        MaskDecode::Host => None,
+    };
+    let masks = match on_device {
+        Some(m) => m.view([n, masks_per_obs as i64, h, w]),
+        None => {
+            let mut masks = vec![0u8; mask_frames.len() * plane];
+            for (f, out) in mask_frames.iter().zip(masks.chunks_exact_mut(plane.max(1))) {
+                decode_frame(f, out).map_err(|e| Error::Obs(e.to_string()))?;
+            }
+            Tensor::from_slice(&masks).view([n, masks_per_obs as i64, h, w]).to_device(device)
+        }
+    };
     let x = if has_rgb {
         let rgb = Tensor::from_slice(&rgb).view([n, h, w, 3]).to_device(device).permute([0, 3, 1, 2]);
         if masks_per_obs > 0 { Tensor::cat(&[rgb, masks], 1) } else { rgb }
@@ -143,6 +183,34 @@ pub fn decode_batch<F: AsRef<[EncodedFrame]>>(spec: &NetworkSpec, batch: &[F], d
         masks
     };
     Ok(preprocess(spec, &x))
+}
+
+/// Rebuilds `[N, H, W]` uint8 masks on `device` from their spans
+/// ([`segdoom_codec::append_spans`]); `None` when a frame's codec has no span
+/// form. The spans expand with `repeat_interleave` into class ids with
+/// [`COPY_ABOVE`] marking copies; a copied pixel takes the value of the
+/// nearest literal pixel above it in its column (or 0 when there is none,
+/// the prediction of the first row), which a running maximum of the literal
+/// rows' indices finds for every pixel at once.
+fn masks_from_spans(frames: &[&EncodedFrame], h: i64, w: i64, device: Device) -> Result<Option<Tensor>> {
+    let (mut values, mut lengths) = (Vec::new(), Vec::new());
+    for f in frames {
+        if !append_spans(f, &mut values, &mut lengths).map_err(|e| Error::Obs(e.to_string()))? {
+            return Ok(None);
+        }
+    }
+    let n = frames.len() as i64;
+    let total = n * h * w;
+    let values = Tensor::from_slice(&values).to_device(device);
+    let lengths = Tensor::from_slice(&lengths).to_device(device);
+    let x = values.f_repeat_interleave_self_tensor(&lengths, 0, total)?.view([n, h, w]);
+    let literal = x.ne(i64::from(COPY_ABOVE));
+    // Row r of a literal pixel is r + 1; 0 stands for the zero row above the frame.
+    let rows = Tensor::arange_start(1, h + 1, (Kind::Int64, device)).view([1, h, 1]);
+    let source = (rows * literal.to_kind(Kind::Int64)).cummax(1).0;
+    let ids = x.clamp_min(0).to_kind(Kind::Uint8);
+    let padded = Tensor::cat(&[Tensor::zeros([n, 1, w], (Kind::Uint8, device)), ids], 1);
+    Ok(Some(padded.gather(1, &source, false)))
 }
 
 /// Converts a `[N, C, H, W]` uint8 batch to the network's float input.
@@ -216,6 +284,62 @@ mod tests {
             }
             let one = preprocess(&spec, &Tensor::from_slice(&bytes).view([3, c as i64, h as i64, w as i64]));
             assert!(batch.allclose(&one, 0.0, 0.0, false), "{repr:?}");
+            // The device path (spans expanded by tensor ops; on the CPU here,
+            // the same ops a GPU runs) gives the same input.
+            let spans = decode_batch_at(&spec, &obs, Device::Cpu, MaskDecode::Device).unwrap();
+            assert!(spans.allclose(&one, 0.0, 0.0, false), "{repr:?} from spans");
         }
+    }
+
+    #[test]
+    fn device_decoding_matches_the_host_on_doom_like_masks() {
+        // Masks shaped like Doom frames (ViZDoom has no pitch, so columns
+        // repeat down the frame): vertical bands whose edges move a little
+        // every few rows, blobs, zero rows at the top; frames where every
+        // copy is longer than a row; and noise where nothing is copied.
+        let (h, w) = (24u32, 40u32);
+        let mut seed = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = |m: u64| {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed % m) as u8
+        };
+        let mut masks = Vec::new();
+        for kind in 0..12 {
+            let mut m = vec![0u8; (h * w) as usize];
+            let edges: Vec<u32> = (0..4).map(|_| u32::from(next(u64::from(w)))).collect();
+            for r in 0..h {
+                for c in 0..w {
+                    let band = edges.iter().filter(|&&e| c >= e + r / 6).count() as u8;
+                    m[(r * w + c) as usize] = match kind % 4 {
+                        0 => band % 13,
+                        1 if r < 3 => 0,
+                        1 => (band + u8::from((r + c) % 11 == 0)) % 13,
+                        2 => 7,
+                        _ => next(13),
+                    };
+                }
+            }
+            masks.push(encode_mask(MaskCodec::Segv1, &m, MaskShape::new(h, w), 13).unwrap());
+        }
+        for k in [1u32, 4] {
+            let repr = if k == 1 { Representation::Ss } else { Representation::SsStack };
+            let spec = NetworkSpec::thesis(repr, k).with_frame(h, w);
+            let obs: Vec<Vec<EncodedFrame>> = masks.chunks(k as usize).map(<[EncodedFrame]>::to_vec).collect();
+            let host = decode_batch_at(&spec, &obs, Device::Cpu, MaskDecode::Host).unwrap();
+            let spans = decode_batch_at(&spec, &obs, Device::Cpu, MaskDecode::Device).unwrap();
+            assert_eq!(host.size(), [12 / i64::from(k), i64::from(k), 24, 40]);
+            assert!(spans.equal(&host), "SS({k}) from spans differs from the host decode");
+        }
+        // A damaged frame is an error on the device path too; a raw mask
+        // (no span form) falls back to the host.
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(h, w);
+        let mut cut = masks[0].clone();
+        cut.data = cut.data.slice(..cut.data.len() - 1);
+        assert!(decode_batch_at(&spec, &[vec![cut]], Device::Cpu, MaskDecode::Device).is_err());
+        let raw = encode_mask(MaskCodec::Raw, &vec![3; (h * w) as usize], MaskShape::new(h, w), 13).unwrap();
+        let x = decode_batch_at(&spec, &[vec![raw]], Device::Cpu, MaskDecode::Device).unwrap();
+        assert!((f64::try_from(x.mean(Kind::Float)).unwrap() - 3.0 * SS_SCALE).abs() < 1e-6);
     }
 }
