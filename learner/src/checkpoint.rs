@@ -34,9 +34,8 @@ pub fn dir(run_dir: &Path) -> PathBuf {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| Error::Checkpoint(format!("{}: {e}", tmp.display())))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::Checkpoint(format!("{}: {e}", path.display())))
+    segdoom_policy::weights::write_atomic(path, bytes)
+        .map_err(|e| Error::Checkpoint(format!("{}: {e}", path.display())))
 }
 
 /// Saves a checkpoint into `run_dir/checkpoint`.
@@ -47,12 +46,7 @@ pub fn save(run_dir: &Path, policy: &Policy, adam: &Adam, state: &State) -> Resu
         &d.join("policy.safetensors"),
         &policy.to_safetensors().map_err(|e| Error::Checkpoint(e.to_string()))?,
     )?;
-    let named = adam.state();
-    let cpu: Vec<(String, Tensor)> = named.iter().map(|(k, t)| (k.clone(), t.to_device(Device::Cpu))).collect();
-    let refs: Vec<(&str, &Tensor)> = cpu.iter().map(|(k, t)| (k.as_str(), t)).collect();
-    let tmp = d.join("optimizer.tmp");
-    Tensor::write_safetensors(&refs, &tmp).map_err(|e| Error::Checkpoint(e.to_string()))?;
-    std::fs::rename(&tmp, d.join("optimizer.safetensors")).map_err(|e| Error::Checkpoint(e.to_string()))?;
+    adam.save(&d.join("optimizer.safetensors"))?;
     let json = serde_json::to_vec_pretty(state).map_err(|e| Error::Checkpoint(e.to_string()))?;
     write_atomic(&d.join("state.json"), &json)
 }

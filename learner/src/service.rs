@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 
 use segdoom_common::keys::{self, ComponentKind, RunId};
 use segdoom_common::shutdown::Shutdown;
-use segdoom_policy::{NetworkSpec, Policy, SplitMix64};
+use segdoom_policy::{NetworkSpec, Policy, Precision, SplitMix64};
 use segdoom_proto::v1::{EpisodeSummary, RolloutChunk, Step};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
@@ -67,6 +67,12 @@ pub struct LearnerConfig {
     pub torch_threads: Option<u32>,
     /// Async: samples from more than this many versions ago are dropped.
     pub max_policy_lag: u64,
+    /// Arithmetic of the network's convolutions in updates: `f32` (SB3's;
+    /// the thesis trained in float32), `bf16` (bfloat16 on float32 master
+    /// weights; ~2x faster updates on CPUs with AMX, see `segdoom bench
+    /// learner`) or `auto` (`bf16` where the CPU or GPU has it natively).
+    /// Actors always act in float32.
+    pub precision: Precision,
 }
 
 impl Default for LearnerConfig {
@@ -80,6 +86,7 @@ impl Default for LearnerConfig {
             mode: Mode::Sync,
             torch_threads: None,
             max_policy_lag: 1,
+            precision: Precision::F32,
         }
     }
 }
@@ -197,7 +204,7 @@ pub fn run(
         tch::set_num_threads(n.max(1) as i32);
     }
     let dev = segdoom_policy::parse_device(&config.device).map_err(|e| Error::Config(e.to_string()))?;
-    let (policy, mut adam, state) = if resume {
+    let (mut policy, mut adam, state) = if resume {
         let (p, a, s) = checkpoint::load(run_dir, dev)?;
         if p.spec() != spec {
             return Err(Error::Config(format!(
@@ -213,6 +220,8 @@ pub fn run(
         let a = Adam::new(config.ppo.learning_rate);
         (p, a, State { version: 1, config: config_toml.to_string(), ..State::default() })
     };
+    policy.set_precision(config.precision);
+    tracing::info!(precision = ?policy.precision(), "update arithmetic");
     let mut progress = Progress {
         version: state.version,
         steps: state.steps,

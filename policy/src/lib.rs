@@ -25,7 +25,7 @@ pub mod obs;
 pub mod spec;
 pub mod weights;
 
-pub use net::{Policy, PolicyOutput, SplitMix64};
+pub use net::{Policy, PolicyOutput, Precision, SplitMix64};
 pub use spec::{NetworkSpec, Representation};
 
 /// Errors of the policy crate.

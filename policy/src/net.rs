@@ -109,8 +109,51 @@ fn batch_norm() -> nn::BatchNormConfig {
     nn::BatchNormConfig { ws_init: nn::Init::Const(1.), bs_init: nn::Init::Const(0.), ..Default::default() }
 }
 
+/// The arithmetic of the convolutional extractor's forward and backward
+/// passes. Weights, batch-norm statistics, heads, losses and the optimiser
+/// stay float32 either way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// float32 throughout, as SB3 trains (the default).
+    #[default]
+    F32,
+    /// Convolutions and the feature layer in bfloat16 on float32 master
+    /// weights, like `torch.autocast(dtype=torch.bfloat16)`: batch norm
+    /// normalises bfloat16 activations with float32 statistics, and the
+    /// gradients reach the float32 weights through the casts. CPUs with AMX
+    /// or AVX-512 BF16 (and GPUs) run these layers 2-3x faster.
+    Bf16,
+    /// `bf16` on a GPU or on a CPU with native bfloat16 arithmetic (AMX or
+    /// AVX-512 BF16), where it pays; `f32` elsewhere, where libtorch would
+    /// emulate it slowly.
+    Auto,
+}
+
+impl Precision {
+    /// What [`Precision::Auto`] means on `device`; the others as they are.
+    pub fn resolve(self, device: Device) -> Self {
+        match self {
+            Self::Auto if device.is_cuda() || cpu_has_native_bf16() => Self::Bf16,
+            Self::Auto => Self::F32,
+            other => other,
+        }
+    }
+}
+
+/// Whether this CPU computes bfloat16 natively (Linux: the `amx_bf16` or
+/// `avx512_bf16` flag in /proc/cpuinfo).
+fn cpu_has_native_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| {
+        info.lines()
+            .filter(|l| l.starts_with("flags"))
+            .any(|l| l.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16"))
+    })
+}
+
 struct Cnn {
     convs: Vec<(nn::Conv2D, nn::BatchNorm)>,
+    strides: Vec<i64>,
     linear: nn::Linear,
     bn: nn::BatchNorm,
 }
@@ -134,17 +177,29 @@ impl Cnn {
         let features = i64::from(spec.features);
         Ok(Self {
             convs,
+            strides: layers.iter().map(|l| l.3).collect(),
             linear: linear(&lin / "0", flat, features, std::f64::consts::SQRT_2, seeder)?,
             bn: nn::batch_norm1d(&lin / "1", features, batch_norm()),
         })
     }
 
-    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
-        let mut x = x.shallow_clone();
-        for (conv, bn) in &self.convs {
-            x = x.apply(conv).apply_t(bn, train).relu();
+    fn forward_t(&self, x: &Tensor, train: bool, precision: Precision) -> Tensor {
+        if precision != Precision::Bf16 {
+            let mut x = x.shallow_clone();
+            for (conv, bn) in &self.convs {
+                x = x.apply(conv).apply_t(bn, train).relu();
+            }
+            return x.flatten(1, -1).apply(&self.linear).apply_t(&self.bn, train).relu();
         }
-        x.flatten(1, -1).apply(&self.linear).apply_t(&self.bn, train).relu()
+        let low = |t: &Tensor| t.to_kind(Kind::BFloat16);
+        let mut x = low(x);
+        for ((conv, bn), &stride) in self.convs.iter().zip(&self.strides) {
+            let bias = conv.bs.as_ref().map(low);
+            x = x.conv2d(&low(&conv.ws), bias.as_ref(), [stride, stride], [0, 0], [1, 1], 1).apply_t(bn, train).relu();
+        }
+        let bias = self.linear.bs.as_ref().map(low);
+        let x = x.flatten(1, -1).linear(&low(&self.linear.ws), bias.as_ref());
+        x.apply_t(&self.bn, train).relu().to_kind(Kind::Float)
     }
 }
 
@@ -176,6 +231,7 @@ pub struct PolicyOutput {
 /// An actor-critic network and its variables.
 pub struct Policy {
     spec: NetworkSpec,
+    precision: Precision,
     vs: nn::VarStore,
     cnn: Option<Cnn>,
     pi: Head,
@@ -209,7 +265,19 @@ impl Policy {
         // SB3 gains: 0.01 for the action head (near-uniform start), 1 for value.
         let action_net = linear(&root / "action_net", width, i64::from(spec.num_actions), 0.01, seeder)?;
         let value_net = linear(&root / "value_net", width, 1, 1.0, seeder)?;
-        Ok(Self { spec, vs, cnn, pi, vf, action_net, value_net })
+        Ok(Self { spec, precision: Precision::F32, vs, cnn, pi, vf, action_net, value_net })
+    }
+
+    /// Sets the arithmetic of the convolutional extractor (not saved with
+    /// the weights: a compute choice, like the device); `Auto` resolves for
+    /// this network's device.
+    pub fn set_precision(&mut self, precision: Precision) {
+        self.precision = precision.resolve(self.device());
+    }
+
+    /// The arithmetic of the convolutional extractor.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The spec this network was built from.
@@ -238,7 +306,7 @@ impl Policy {
     /// statistics for acting.
     pub fn forward_t(&self, obs: &Tensor, train: bool) -> PolicyOutput {
         let features = match &self.cnn {
-            Some(cnn) => cnn.forward_t(obs, train),
+            Some(cnn) => cnn.forward_t(obs, train, self.precision),
             None => obs.flatten(1, -1),
         };
         let logits = self.pi.forward(&features).apply(&self.action_net);
@@ -342,5 +410,25 @@ mod tests {
         let names: Vec<String> = p.var_store().variables().into_keys().collect();
         assert!(names.contains(&"mlp_extractor.policy_net.0.weight".to_string()), "{names:?}");
         assert_eq!(names.len(), 12);
+    }
+
+    #[test]
+    fn bf16_extractor_tracks_f32_and_trains_the_f32_weights() {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(72, 128);
+        let mut p = Policy::new(spec, Device::Cpu, 3).expect("build");
+        let x = Tensor::rand([8, 1, 72, 128], (Kind::Float, Device::Cpu));
+        let f32_out = p.forward_t(&x, true);
+        p.set_precision(Precision::Bf16);
+        let out = p.forward_t(&x, true);
+        assert_eq!(out.logits.kind(), Kind::Float, "heads stay float32");
+        // bfloat16 keeps 8 bits of mantissa: close to, but not equal to, f32.
+        let diff = f64::try_from((&out.values - &f32_out.values).abs().max()).expect("scalar");
+        let scale = f64::try_from(f32_out.values.abs().max()).expect("scalar");
+        assert!(diff > 0.0, "the bf16 path must not be the f32 one");
+        assert!(diff < 0.05 * scale.max(1e-3), "diff {diff} against values up to {scale}");
+        out.values.sum(Kind::Float).backward();
+        let w = &p.var_store().variables()["features_extractor.cnn.0.weight"];
+        assert_eq!(w.kind(), Kind::Float);
+        assert!(f64::try_from(w.grad().abs().sum(Kind::Float)).expect("scalar") > 0.0, "gradients reach f32 weights");
     }
 }

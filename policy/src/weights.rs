@@ -14,6 +14,24 @@ use tch::{Device, Kind, Tensor};
 
 use crate::{Error, NetworkSpec, Policy, Result};
 
+/// Writes `bytes` to a temporary file beside `path` (`<path>.tmp`) and
+/// renames it over `path`, so a crash never leaves half a file: readers see
+/// the old file or the new one. Every checkpoint and model file goes
+/// through here.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = temporary_path(path);
+    std::fs::write(&tmp, bytes)?;
+    std::fs::rename(&tmp, path)
+}
+
+/// Where [`write_atomic`] (and writers that need a path of their own, such
+/// as libtorch's safetensors writer) put a file before renaming it.
+pub fn temporary_path(path: &Path) -> std::path::PathBuf {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    tmp.into()
+}
+
 /// Metadata key of the network spec.
 pub const SPEC_KEY: &str = "segdoom.spec";
 const NUM_BATCHES: &str = "num_batches_tracked";
@@ -130,10 +148,7 @@ impl Policy {
     /// a crash never leaves half a file).
     pub fn save(&self, path: &Path) -> Result<()> {
         let bytes = self.to_safetensors()?;
-        let io = |source| Error::Io { path: path.to_path_buf(), source };
-        let tmp = path.with_extension("safetensors.tmp");
-        std::fs::write(&tmp, bytes).map_err(io)?;
-        std::fs::rename(&tmp, path).map_err(io)
+        write_atomic(path, &bytes).map_err(|source| Error::Io { path: path.to_path_buf(), source })
     }
 
     /// Reads a `.safetensors` file written by [`Policy::save`].

@@ -20,7 +20,7 @@ use segdoom_common::shutdown::Shutdown;
 use segdoom_learner::adam::Adam;
 use segdoom_learner::buffer::{Carry, Memory, Rollout};
 use segdoom_learner::ppo::PpoConfig;
-use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
+use segdoom_policy::{NetworkSpec, Policy, Precision, Representation, SplitMix64};
 use segdoom_proto::v1::{RolloutChunk, Step};
 use serde::Serialize;
 use tch::{Device, Tensor};
@@ -57,8 +57,11 @@ struct ThroughputRow {
     representation: &'static str,
     samples: usize,
     segdoom_samples_per_second: f64,
+    /// The same update with `precision = "bf16"`.
+    segdoom_bf16_samples_per_second: f64,
     sb3_samples_per_second: f64,
     ratio: f64,
+    bf16_ratio: f64,
     decode_fraction: f64,
 }
 
@@ -140,16 +143,15 @@ fn throughput(
     policy.save(&weights)?;
     let n = r.len();
     let config = PpoConfig { batch_size: args.batch, n_epochs: args.epochs, ..PpoConfig::default() };
-    let stats = segdoom_learner::update::update(
-        &policy,
-        &mut Adam::new(1e-3),
-        &r,
-        &config,
-        0,
-        &mut SplitMix64(1),
-        Device::Cpu,
-    )?;
+    let timed = |precision: Precision| -> anyhow::Result<segdoom_learner::update::UpdateStats> {
+        let mut p = Policy::new(spec.clone(), Device::Cpu, 0)?;
+        p.set_precision(precision);
+        Ok(segdoom_learner::update::update(&p, &mut Adam::new(1e-3), &r, &config, 0, &mut SplitMix64(1), Device::Cpu)?)
+    };
+    let stats = timed(Precision::F32)?;
+    let bf16 = timed(Precision::Bf16)?;
     let ours = (n * args.epochs as usize) as f64 / stats.seconds;
+    let ours_bf16 = (n * args.epochs as usize) as f64 / bf16.seconds;
 
     // SB3 gets the same samples as [n_steps, 1 env, ...] float32, as its buffer holds them.
     let all: Vec<usize> = (0..n).collect();
@@ -194,8 +196,10 @@ fn throughput(
         representation: name,
         samples: n,
         segdoom_samples_per_second: ours,
+        segdoom_bf16_samples_per_second: ours_bf16,
         sb3_samples_per_second: sb3,
         ratio: ours / sb3,
+        bf16_ratio: ours_bf16 / sb3,
         decode_fraction: stats.decode_seconds / stats.seconds,
     })
 }
@@ -247,18 +251,24 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
         args.epochs,
         tch::get_num_threads()
     );
-    println!("{:<8} {:>8} {:>14} {:>12} {:>7} {:>10}", "", "samples", "segdoom/s", "SB3/s", "ratio", "decoding");
+    println!(
+        "{:<8} {:>8} {:>10} {:>11} {:>9} {:>7} {:>7} {:>10}",
+        "", "samples", "SB3/s", "segdoom/s", "bf16/s", "ratio", "bf16", "decoding"
+    );
     for r in &rows {
         println!(
-            "{:<8} {:>8} {:>14.0} {:>12.0} {:>6.2}x {:>9.1}%",
+            "{:<8} {:>8} {:>10.0} {:>11.0} {:>9.0} {:>6.2}x {:>6.2}x {:>9.1}%",
             r.representation,
             r.samples,
-            r.segdoom_samples_per_second,
             r.sb3_samples_per_second,
+            r.segdoom_samples_per_second,
+            r.segdoom_bf16_samples_per_second,
             r.ratio,
+            r.bf16_ratio,
             100.0 * r.decode_fraction
         );
     }
+    println!("SB3 and segdoom train in float32; bf16 is segdoom with precision = \"bf16\" (SB3 has no such mode)");
     println!("targets: >= 2x SB3; decoding <= 5 % of update time");
     Ok(())
 }

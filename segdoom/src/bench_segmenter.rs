@@ -57,6 +57,9 @@ pub struct SegmenterBenchArgs {
     game: crate::game_args::GameArgs,
     #[command(flatten)]
     device: crate::segmenter_cmd::DeviceArgs,
+    /// Compute in bfloat16 (every row: forward, service and actor).
+    #[arg(long)]
+    bf16: bool,
     /// Print JSON instead of tables.
     #[arg(long)]
     json: bool,
@@ -91,6 +94,7 @@ struct ActorRow {
 #[derive(Debug, Serialize)]
 struct Report {
     device: String,
+    precision: &'static str,
     backbone: Backbone,
     frame: [u32; 2],
     forward: Vec<ForwardRow>,
@@ -255,10 +259,13 @@ fn actor_row(args: &SegmenterBenchArgs, model: &Segmenter, source: SsSource) -> 
 /// Runs `segdoom bench segmenter`.
 pub fn segmenter(args: SegmenterBenchArgs) -> anyhow::Result<()> {
     let device = args.device.apply()?;
-    let model = match &args.model {
+    let mut model = match &args.model {
         Some(p) => Segmenter::load(p, Some(ModelSpec::new(args.backbone)), device)?,
         None => Segmenter::new(ModelSpec::new(args.backbone), device),
     };
+    if args.bf16 {
+        model.use_bf16();
+    }
     let backbone = model.spec().backbone;
     let mut forward: Vec<ForwardRow> = Vec::new();
     for &b in &args.batches {
@@ -301,6 +308,7 @@ pub fn segmenter(args: SegmenterBenchArgs) -> anyhow::Result<()> {
     }
     let report = Report {
         device: format!("{device:?}"),
+        precision: if args.bf16 { "bf16" } else { "f32" },
         backbone,
         frame: [WIDTH, HEIGHT],
         forward,
@@ -313,7 +321,10 @@ pub fn segmenter(args: SegmenterBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
     }
-    println!("DeepLabV3 {backbone:?} on {}, {WIDTH}x{HEIGHT} frames (rows 0-119 segmented)", report.device);
+    println!(
+        "DeepLabV3 {backbone:?} on {} in {}, {WIDTH}x{HEIGHT} frames (rows 0-119 segmented)",
+        report.device, report.precision
+    );
     println!("\nforward pass        frames/s   ms/batch   vs batch 1");
     for r in &report.forward {
         println!(

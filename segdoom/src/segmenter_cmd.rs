@@ -67,6 +67,11 @@ pub struct ModelArgs {
     backbone: Option<Backbone>,
     #[command(flatten)]
     device: DeviceArgs,
+    /// Compute in bfloat16 (weights converted on load): ~2x the frames/s on
+    /// CPUs with AMX and on GPUs; masks may differ from float32's where two
+    /// classes are nearly tied.
+    #[arg(long)]
+    bf16: bool,
 }
 
 impl ModelArgs {
@@ -74,7 +79,11 @@ impl ModelArgs {
         let device = self.device.apply()?;
         let path = if self.model.is_dir() { self.model.join("best.safetensors") } else { self.model.clone() };
         let path = if path.exists() || !self.model.is_dir() { path } else { self.model.join("model.safetensors") };
-        Ok(Segmenter::load(&path, self.backbone.map(ModelSpec::new), device)?)
+        let mut model = Segmenter::load(&path, self.backbone.map(ModelSpec::new), device)?;
+        if self.bf16 {
+            model.use_bf16();
+        }
+        Ok(model)
     }
 }
 

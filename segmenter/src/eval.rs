@@ -110,11 +110,6 @@ fn abbreviate(name: &str) -> String {
     }
 }
 
-/// IoU of one class by name (for tests and reports); `None` when NaN.
-pub fn class_iou(c: &Confusion, class: usize) -> Option<f64> {
-    c.iou().get(class).copied().filter(|v| !v.is_nan())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

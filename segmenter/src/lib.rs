@@ -53,7 +53,5 @@ pub type Result<T> = std::result::Result<T, Error>;
 /// Writes `bytes` to a temporary file beside `path` and renames it, so a
 /// crash never leaves half a file.
 pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| Error::Io(format!("{}: {e}", tmp.display())))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::Io(format!("{}: {e}", path.display())))
+    segdoom_policy::weights::write_atomic(path, bytes).map_err(|e| Error::Io(format!("{}: {e}", path.display())))
 }

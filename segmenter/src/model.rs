@@ -511,6 +511,8 @@ pub struct Segmenter {
     vs: nn::VarStore,
     net: DeepLabV3,
     spec: ModelSpec,
+    /// The kind the network computes in (float32 unless [`Segmenter::use_bf16`]).
+    kind: Kind,
 }
 
 impl Segmenter {
@@ -518,7 +520,17 @@ impl Segmenter {
     pub fn new(spec: ModelSpec, device: Device) -> Self {
         let vs = nn::VarStore::new(device);
         let net = DeepLabV3::new(&vs.root(), spec.backbone, spec.head_channels as i64, spec.classes as i64);
-        Self { vs, net, spec }
+        Self { vs, net, spec, kind: Kind::Float }
+    }
+
+    /// Converts the weights to bfloat16 for inference: a serving choice
+    /// (training stays float32, and a converted model is not saved). On CPUs
+    /// with AMX this gives ~2x the frames/s of float32, most of it at larger
+    /// batches (`segdoom bench segmenter --bf16`); masks can differ from the
+    /// float32 ones where two classes' logits are within bfloat16's rounding.
+    pub fn use_bf16(&mut self) {
+        self.vs.bfloat16();
+        self.kind = Kind::BFloat16;
     }
 
     /// Loads a model file: a segdoom file carries its spec in its metadata;
@@ -557,6 +569,9 @@ impl Segmenter {
     /// The weights with the spec in the metadata (loadable by PyTorch into
     /// torchvision's model with `strict=False`: no aux classifier).
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
+        if self.kind != Kind::Float {
+            return Err(Error::Weights("a model converted for bfloat16 inference is not saved".into()));
+        }
         let json = serde_json::to_string(&self.spec).map_err(|e| Error::Weights(e.to_string()))?;
         segdoom_policy::weights::var_store_to_safetensors(&self.vs, HashMap::from([(SPEC_KEY.to_string(), json)]))
             .map_err(|e| Error::Weights(e.to_string()))
@@ -604,12 +619,13 @@ impl Segmenter {
         let mean = Tensor::from_slice(&IMAGENET_MEAN).to_kind(Kind::Float).to_device(dev).view([1, 3, 1, 1]);
         let std = Tensor::from_slice(&IMAGENET_STD).to_kind(Kind::Float).to_device(dev).view([1, 3, 1, 1]);
         let x = (x - mean) / std;
-        match self.spec.input {
+        let x = match self.spec.input {
             Some([h, w]) if (h as i64, w as i64) != (rows, size[2]) => {
                 x.upsample_bilinear2d([h as i64, w as i64], false, None, None)
             }
             _ => x,
-        }
+        };
+        x.to_kind(self.kind)
     }
 
     /// Predicted masks `[N, H, W]` (uint8 class ids, on the CPU) for RGB

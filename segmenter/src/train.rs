@@ -365,11 +365,7 @@ fn checkpoint(out: &Path, model: &Segmenter, adam: &Adam, state: &TrainState) ->
     let d = out.join("checkpoint");
     std::fs::create_dir_all(&d).map_err(io(&d))?;
     model.save(&d.join("model.safetensors"))?;
-    let cpu: Vec<(String, Tensor)> = adam.state().into_iter().map(|(k, t)| (k, t.to_device(Device::Cpu))).collect();
-    let refs: Vec<(&str, &Tensor)> = cpu.iter().map(|(k, t)| (k.as_str(), t)).collect();
-    let tmp = d.join("optimizer.tmp");
-    Tensor::write_safetensors(&refs, &tmp)?;
-    std::fs::rename(&tmp, d.join("optimizer.safetensors")).map_err(io(&d))?;
+    adam.save(&d.join("optimizer.safetensors")).map_err(|e| Error::Io(e.to_string()))?;
     model.save(&out.join("model.safetensors"))?;
     let json = serde_json::to_vec_pretty(state).map_err(|e| Error::Io(e.to_string()))?;
     // Each file is replaced whole; a crash between them can pair newer

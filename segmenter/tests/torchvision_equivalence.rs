@@ -79,3 +79,25 @@ fn saved_models_carry_their_spec() {
     std::fs::write(&path, b"not safetensors").unwrap();
     assert!(Segmenter::load(&path, None, Device::Cpu).is_err());
 }
+
+/// bfloat16 inference computes the same function to bfloat16's precision,
+/// keeps the mask contract, and is never saved.
+#[test]
+fn bf16_inference_tracks_float32() {
+    let spec = ModelSpec { input: Some([30, 64]), ..ModelSpec::new(Backbone::MobilenetV3Large) };
+    let full = Segmenter::new(spec, Device::Cpu);
+    let mut low = Segmenter::from_bytes(&full.to_safetensors().unwrap(), None, Device::Cpu).unwrap();
+    low.use_bf16();
+    let rgb = Tensor::randint(256, [2, 144, 256, 3], (Kind::Uint8, Device::Cpu));
+    let a = full.logits(&full.preprocess(&rgb));
+    let b = low.logits(&low.preprocess(&rgb));
+    assert_eq!(b.kind(), Kind::BFloat16, "the bf16 model computes in bfloat16");
+    let diff = f64::try_from((&a - b.to_kind(Kind::Float)).abs().max()).unwrap();
+    let range = f64::try_from(a.abs().max()).unwrap();
+    assert!(diff > 0.0 && diff < 0.1 * range, "max |logit difference| {diff} against logits up to {range}");
+    let masks = low.predict(&rgb);
+    assert_eq!((masks.size(), masks.kind()), (vec![2, 144, 256], Kind::Uint8));
+    assert!(i64::try_from(masks.max().to_kind(Kind::Int64)).unwrap() < 13);
+    assert_eq!(i64::try_from(masks.narrow(1, 120, 24).to_kind(Kind::Int64).sum(Kind::Int64)).unwrap(), 0);
+    assert!(low.to_safetensors().is_err(), "a converted model is not saved");
+}
