@@ -218,7 +218,17 @@ pub fn preprocess(spec: &NetworkSpec, obs: &Tensor) -> Tensor {
     let layout = ss_channels(spec);
     let scale: Vec<f32> = layout.iter().map(|&ss| if ss { SS_SCALE as f32 } else { 1.0 / 255.0 }).collect();
     let scale = Tensor::from_slice(&scale).to_device(obs.device()).view([1, layout.len() as i64, 1, 1]);
-    obs.to_kind(Kind::Float) * scale
+    if obs.kind() == Kind::Float {
+        // to_kind would return `obs` itself: never scale the caller's tensor.
+        return obs * scale;
+    }
+    // Scaled in place: an out-of-place product allocates a second batch-sized
+    // float tensor, whose fresh pages cost ~10x the multiply (measured with
+    // torch on this machine: 11.7 ms against 0.9 ms for a 32-frame RGB+SS
+    // batch at 144x256).
+    let mut x = obs.to_kind(Kind::Float);
+    let _ = x.g_mul_(&scale);
+    x
 }
 
 /// Decodes a batch of observations into the network's float input on `device`.
