@@ -2,6 +2,7 @@
 //! key-expression map, tracing, strict TOML config loading and shutdown.
 //!
 //! # Layout
+//! - [`alloc`]: keeping libtorch's large temporaries on the heap.
 //! - [`bus`]: [`bus::BusArgs`], the `--mode/--connect/--listen/--zenoh-config`
 //!   flags flattened into every service, and opening a zenoh session from them.
 //! - [`keys`]: every key expression segdoom uses, built here and nowhere else,
@@ -14,6 +15,7 @@
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod alloc;
 pub mod bus;
 pub mod classes;
 pub mod config;

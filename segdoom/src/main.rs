@@ -127,6 +127,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     segdoom_common::telemetry::init(cli.verbose);
+    // Before any tensor: every role runs libtorch in this process.
+    if !segdoom_common::alloc::keep_large_allocations() {
+        tracing::debug!("the allocator kept its mmap threshold; large tensors page-fault on every step");
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
