@@ -6,10 +6,10 @@
 
 use std::collections::VecDeque;
 
-use segdoom_policy::obs::decode_batch;
+use segdoom_policy::obs::{MaskDecode, decode_batch_as};
 use segdoom_policy::{NetworkSpec, Representation};
 use segdoom_proto::v1::{EncodedFrame, Step};
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::gae::{Stream, bootstrapped_reward, gae};
 use crate::ppo::Minibatch;
@@ -187,8 +187,9 @@ impl Rollout {
         Ok(())
     }
 
-    /// The minibatch of samples `idx`, observations decoded into the batch.
-    pub fn minibatch(&self, idx: &[usize], device: Device) -> Result<Minibatch> {
+    /// The minibatch of samples `idx`, observations decoded into the batch
+    /// as `kind` (float32, or bfloat16 for a bf16 extractor: [`segdoom_policy::Policy::input_kind`]).
+    pub fn minibatch(&self, idx: &[usize], device: Device, kind: Kind) -> Result<Minibatch> {
         let spec = self.spec()?;
         let n = idx.len() as i64;
         let obs = if spec.representation == Representation::Vector {
@@ -204,7 +205,8 @@ impl Rollout {
                     ids.iter().map(|&f| self.frames[f as usize].clone()).collect()
                 })
                 .collect();
-            decode_batch(spec, &batch, device).map_err(|e| Error::Rollout(e.to_string()))?
+            decode_batch_as(spec, &batch, device, MaskDecode::for_device(device), kind)
+                .map_err(|e| Error::Rollout(e.to_string()))?
         };
         let pick_f = |v: &[f32]| Tensor::from_slice(&idx.iter().map(|&i| v[i]).collect::<Vec<_>>()).to_device(device);
         Ok(Minibatch {
@@ -255,7 +257,7 @@ mod tests {
 
     /// The class ids of sample i's channels.
     fn stack_ids(r: &Rollout, i: usize) -> Vec<u8> {
-        let obs = r.minibatch(&[i], Device::Cpu).unwrap().obs;
+        let obs = r.minibatch(&[i], Device::Cpu, Kind::Float).unwrap().obs;
         // Channels hold id * 20 / 255; every pixel of a channel is the same.
         let firsts: Vec<f32> = Vec::try_from(obs.get(0).select(1, 0).select(1, 0).to_kind(Kind::Float)).unwrap();
         firsts.iter().map(|v| (v * 255.0 / 20.0).round() as u8).collect()

@@ -65,7 +65,7 @@ pub fn update(
     'epochs: for _ in 0..config.n_epochs {
         for idx in permutation(n, rng).chunks(batch) {
             let t = Instant::now();
-            let mb = rollout.minibatch(idx, device)?;
+            let mb = rollout.minibatch(idx, device, policy.input_kind())?;
             decode += t.elapsed().as_secs_f64();
             let Some(s) = step(policy, adam, &params, &mb, config, clip) else { break 'epochs };
             sum.policy_gradient_loss += s.policy_gradient_loss;

@@ -73,7 +73,7 @@ fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
         probe.add_stream(s, 0.0, &mut Carry::default(), config.gamma, config.gae_lambda).unwrap();
     }
     let all: Vec<usize> = (0..n).collect();
-    let obs = probe.minibatch(&all, Device::Cpu).unwrap().obs;
+    let obs = probe.minibatch(&all, Device::Cpu, tch::Kind::Float).unwrap().obs;
     let (actions, log_probs, values) = policy.act(&obs, false);
     let (actions, log_probs, values): (Vec<i64>, Vec<f32>, Vec<f32>) =
         (Vec::try_from(&actions).unwrap(), Vec::try_from(&log_probs).unwrap(), Vec::try_from(&values).unwrap());

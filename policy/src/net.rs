@@ -184,21 +184,18 @@ impl Cnn {
     }
 
     fn forward_t(&self, x: &Tensor, train: bool, precision: Precision) -> Tensor {
-        if precision != Precision::Bf16 {
-            let mut x = x.shallow_clone();
-            for (conv, bn) in &self.convs {
-                x = x.apply(conv).apply_t(bn, train).relu();
-            }
-            return x.flatten(1, -1).apply(&self.linear).apply_t(&self.bn, train).relu();
-        }
-        let low = |t: &Tensor| t.to_kind(Kind::BFloat16);
-        let mut x = low(x);
+        // bf16 casts the input and the float32 weights (to_kind is the tensor
+        // itself when the kind already matches, so float32 runs the layers'
+        // own ops on their own weights).
+        let kind = if precision == Precision::Bf16 { Kind::BFloat16 } else { Kind::Float };
+        let cast = |t: &Tensor| t.to_kind(kind);
+        let mut x = cast(x);
         for ((conv, bn), &stride) in self.convs.iter().zip(&self.strides) {
-            let bias = conv.bs.as_ref().map(low);
-            x = x.conv2d(&low(&conv.ws), bias.as_ref(), [stride, stride], [0, 0], [1, 1], 1).apply_t(bn, train).relu();
+            let bias = conv.bs.as_ref().map(cast);
+            x = x.conv2d(&cast(&conv.ws), bias.as_ref(), [stride, stride], [0, 0], [1, 1], 1).apply_t(bn, train).relu();
         }
-        let bias = self.linear.bs.as_ref().map(low);
-        let x = x.flatten(1, -1).linear(&low(&self.linear.ws), bias.as_ref());
+        let bias = self.linear.bs.as_ref().map(cast);
+        let x = x.flatten(1, -1).linear(&cast(&self.linear.ws), bias.as_ref());
         x.apply_t(&self.bn, train).relu().to_kind(Kind::Float)
     }
 }
@@ -278,6 +275,13 @@ impl Policy {
     /// The arithmetic of the convolutional extractor.
     pub fn precision(&self) -> Precision {
         self.precision
+    }
+
+    /// The kind its image input is best decoded to
+    /// ([`crate::obs::decode_batch_as`]): bfloat16 for a bf16 extractor, which
+    /// then skips casting it, float32 otherwise.
+    pub fn input_kind(&self) -> Kind {
+        if self.precision == Precision::Bf16 && self.cnn.is_some() { Kind::BFloat16 } else { Kind::Float }
     }
 
     /// The spec this network was built from.

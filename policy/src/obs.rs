@@ -80,10 +80,24 @@ pub fn decode_observation(
     out: &mut [u8],
     scratch: &mut Vec<u8>,
 ) -> Result<()> {
+    let identity: [u8; 256] = std::array::from_fn(|b| b as u8);
+    decode_observation_with(spec, frames, out, scratch, &vec![identity; ss_channels(spec).len()])
+}
+
+/// [`decode_observation`] through a per-channel table from byte to output
+/// element (`tables[c][byte]`), so decoding, the RGB transpose and the
+/// input scaling are one pass over the pixels.
+fn decode_observation_with<T: Copy>(
+    spec: &NetworkSpec,
+    frames: &[EncodedFrame],
+    out: &mut [T],
+    scratch: &mut Vec<u8>,
+    tables: &[[T; 256]],
+) -> Result<()> {
     let plane = (spec.height * spec.width) as usize;
     if out.len() != plane * ss_channels(spec).len() {
         return Err(Error::Obs(format!(
-            "output holds {} bytes, the observation needs {}",
+            "output holds {} elements, the observation needs {}",
             out.len(),
             plane * ss_channels(spec).len()
         )));
@@ -91,19 +105,26 @@ pub fn decode_observation(
     check_frames(spec, frames)?;
     let mut channel = 0;
     for f in frames {
-        if f.channels == 1 {
-            decode_frame(f, &mut out[channel * plane..(channel + 1) * plane]).map_err(|e| Error::Obs(e.to_string()))?;
-            channel += 1;
-        } else {
-            scratch.resize(plane * 3, 0);
-            decode_frame(f, scratch).map_err(|e| Error::Obs(e.to_string()))?;
-            for (p, px) in scratch.chunks_exact(3).enumerate() {
-                for c in 0..3 {
-                    out[(channel + c) * plane + p] = px[c];
-                }
+        let channels = f.channels as usize;
+        scratch.resize(plane * channels, 0);
+        decode_frame(f, scratch).map_err(|e| Error::Obs(e.to_string()))?;
+        if channels == 1 {
+            let t = &tables[channel];
+            for (o, &b) in out[channel * plane..(channel + 1) * plane].iter_mut().zip(scratch.iter()) {
+                *o = t[usize::from(b)];
             }
-            channel += 3;
+        } else {
+            // check_frames allows 3-channel images only.
+            let (r, rest) = out[channel * plane..(channel + 3) * plane].split_at_mut(plane);
+            let (g, b) = rest.split_at_mut(plane);
+            let (tr, tg, tb) = (&tables[channel], &tables[channel + 1], &tables[channel + 2]);
+            for (((px, r), g), b) in scratch.chunks_exact(3).zip(r).zip(g).zip(b) {
+                *r = tr[usize::from(px[0])];
+                *g = tg[usize::from(px[1])];
+                *b = tb[usize::from(px[2])];
+            }
         }
+        channel += channels;
     }
     Ok(())
 }
@@ -129,20 +150,50 @@ impl MaskDecode {
 }
 
 /// Decodes a batch of observations into the network's float input on
-/// `device`: RGB frames into one H x W x 3 slab that torch turns
-/// channels-first (vectorised, and on the GPU when `device` is one), masks
-/// as [`MaskDecode::for_device`] picks.
-pub fn decode_batch<F: AsRef<[EncodedFrame]>>(spec: &NetworkSpec, batch: &[F], device: Device) -> Result<Tensor> {
-    decode_batch_at(spec, batch, device, MaskDecode::for_device(device))
+/// `device`, as [`decode_batch_as`] does with float32 and the mask decoding
+/// [`MaskDecode::for_device`] picks.
+pub fn decode_batch<F: AsRef<[EncodedFrame]> + Sync>(
+    spec: &NetworkSpec,
+    batch: &[F],
+    device: Device,
+) -> Result<Tensor> {
+    decode_batch_as(spec, batch, device, MaskDecode::for_device(device), Kind::Float)
 }
 
-/// [`decode_batch`] with the mask decoding chosen by the caller.
-pub fn decode_batch_at<F: AsRef<[EncodedFrame]>>(
+/// [`decode_batch`] with the mask decoding chosen by the caller (float32).
+pub fn decode_batch_at<F: AsRef<[EncodedFrame]> + Sync>(
     spec: &NetworkSpec,
     batch: &[F],
     device: Device,
     at: MaskDecode,
 ) -> Result<Tensor> {
+    decode_batch_as(spec, batch, device, at, Kind::Float)
+}
+
+/// Decodes a batch into the network's input of `kind` (`Float`, or
+/// `BFloat16` for a bf16 extractor, which then skips its own cast; the
+/// values are float32's, rounded to nearest even as torch rounds).
+///
+/// On the CPU with [`MaskDecode::Host`] every observation decodes straight
+/// into the batch tensor, channels first and scaled, in one pass over the
+/// pixels split over libtorch's threads: going through a uint8 tensor,
+/// torch's permute and `cat`, and a float conversion made RGB+SS decoding
+/// ~8 % of a PPO update. Elsewhere the bytes (or, for masks on the device,
+/// their spans) cross to `device` as uint8 and convert there, which moves
+/// a quarter of the bytes to a GPU.
+pub fn decode_batch_as<F: AsRef<[EncodedFrame]> + Sync>(
+    spec: &NetworkSpec,
+    batch: &[F],
+    device: Device,
+    at: MaskDecode,
+    kind: Kind,
+) -> Result<Tensor> {
+    if !matches!(kind, Kind::Float | Kind::BFloat16) {
+        return Err(Error::Obs(format!("observations decode to Float or BFloat16, not {kind:?}")));
+    }
+    if device == Device::Cpu && at == MaskDecode::Host {
+        return decode_on_host(spec, batch, kind);
+    }
     let plane = (spec.height * spec.width) as usize;
     let layout = ss_channels(spec);
     let masks_per_obs = layout.iter().filter(|&&m| m).count();
@@ -182,7 +233,79 @@ pub fn decode_batch_at<F: AsRef<[EncodedFrame]>>(
     } else {
         masks
     };
-    Ok(preprocess(spec, &x))
+    Ok(preprocess(spec, &x).to_kind(kind))
+}
+
+/// Elements below which decoding on one thread beats splitting it.
+const PARALLEL_MIN: usize = 1 << 17;
+
+/// The CPU path of [`decode_batch_as`]: a fresh `[N, C, H, W]` tensor of
+/// `kind` filled observation by observation.
+fn decode_on_host<F: AsRef<[EncodedFrame]> + Sync>(spec: &NetworkSpec, batch: &[F], kind: Kind) -> Result<Tensor> {
+    let scales = channel_scales(spec);
+    let per_obs = (spec.height * spec.width) as usize * scales.len();
+    let size = [batch.len() as i64, scales.len() as i64, i64::from(spec.height), i64::from(spec.width)];
+    let x = Tensor::empty(size, (kind, Device::Cpu));
+    if batch.is_empty() || per_obs == 0 {
+        return Ok(x);
+    }
+    let total = batch.len() * per_obs;
+    // SAFETY: `x` is a fresh contiguous CPU tensor of `total` elements of
+    // `kind` (4-byte floats or 2-byte bfloat16), owned here until returned;
+    // nothing else can reach its storage while the slice lives.
+    match kind {
+        Kind::BFloat16 => {
+            let out = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<u16>(), total) };
+            let tables: Vec<[u16; 256]> =
+                scales.iter().map(|&s| std::array::from_fn(|b| bf16_bits(b as f32 * s))).collect();
+            fill_observations(spec, batch, out, &tables)?;
+        }
+        _ => {
+            let out = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<f32>(), total) };
+            let tables: Vec<[f32; 256]> = scales.iter().map(|&s| std::array::from_fn(|b| b as f32 * s)).collect();
+            fill_observations(spec, batch, out, &tables)?;
+        }
+    }
+    Ok(x)
+}
+
+/// Decodes `batch` into consecutive observations of `out`, over up to
+/// libtorch's thread count of threads.
+fn fill_observations<F: AsRef<[EncodedFrame]> + Sync, T: Copy + Send + Sync>(
+    spec: &NetworkSpec,
+    batch: &[F],
+    out: &mut [T],
+    tables: &[[T; 256]],
+) -> Result<()> {
+    let per_obs = out.len() / batch.len().max(1);
+    let fill = |batch: &[F], out: &mut [T]| -> Result<()> {
+        let mut scratch = Vec::new();
+        for (frames, o) in batch.iter().zip(out.chunks_exact_mut(per_obs)) {
+            decode_observation_with(spec, frames.as_ref(), o, &mut scratch, tables)?;
+        }
+        Ok(())
+    };
+    let threads = (tch::get_num_threads().max(1) as usize).min(out.len().div_ceil(PARALLEL_MIN)).min(batch.len());
+    if threads <= 1 {
+        return fill(batch, out);
+    }
+    let per_thread = batch.len().div_ceil(threads);
+    std::thread::scope(|s| {
+        let jobs: Vec<_> = batch
+            .chunks(per_thread)
+            .zip(out.chunks_mut(per_thread * per_obs))
+            .map(|(b, o)| s.spawn(move || fill(b, o)))
+            .collect();
+        jobs.into_iter()
+            .try_for_each(|j| j.join().unwrap_or_else(|_| Err(Error::Obs("a decoding thread panicked".into()))))
+    })
+}
+
+/// The bits of `x` as bfloat16, rounded to nearest even (as torch and
+/// `c10::BFloat16` round); `x` is a finite input value here.
+fn bf16_bits(x: f32) -> u16 {
+    let bits = x.to_bits();
+    ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16
 }
 
 /// Rebuilds `[N, H, W]` uint8 masks on `device` from their spans
@@ -213,11 +336,15 @@ fn masks_from_spans(frames: &[&EncodedFrame], h: i64, w: i64, device: Device) ->
     Ok(Some(padded.gather(1, &source, false)))
 }
 
+/// The factor of each input channel: 1/255 for RGB, [`SS_SCALE`] for masks.
+fn channel_scales(spec: &NetworkSpec) -> Vec<f32> {
+    ss_channels(spec).iter().map(|&ss| if ss { SS_SCALE as f32 } else { 1.0 / 255.0 }).collect()
+}
+
 /// Converts a `[N, C, H, W]` uint8 batch to the network's float input.
 pub fn preprocess(spec: &NetworkSpec, obs: &Tensor) -> Tensor {
-    let layout = ss_channels(spec);
-    let scale: Vec<f32> = layout.iter().map(|&ss| if ss { SS_SCALE as f32 } else { 1.0 / 255.0 }).collect();
-    let scale = Tensor::from_slice(&scale).to_device(obs.device()).view([1, layout.len() as i64, 1, 1]);
+    let scale = channel_scales(spec);
+    let scale = Tensor::from_slice(&scale).to_device(obs.device()).view([1, scale.len() as i64, 1, 1]);
     if obs.kind() == Kind::Float {
         // to_kind would return `obs` itself: never scale the caller's tensor.
         return obs * scale;
@@ -299,6 +426,40 @@ mod tests {
             let spans = decode_batch_at(&spec, &obs, Device::Cpu, MaskDecode::Device).unwrap();
             assert!(spans.allclose(&one, 0.0, 0.0, false), "{repr:?} from spans");
         }
+    }
+
+    #[test]
+    fn host_decoding_fills_float_and_bf16_batches_across_threads() {
+        // Big enough to be split over threads; the RGB bytes take every value.
+        let (h, w) = (48u32, 64u32);
+        let spec = NetworkSpec::thesis(Representation::RgbSs, 1).with_frame(h, w);
+        let obs: Vec<Vec<EncodedFrame>> = (0..24u32)
+            .map(|i| {
+                let rgb: Vec<u8> = (0..h * w * 3).map(|p| (p * 31 + i * 7) as u8).collect();
+                let m: Vec<u8> = (0..h * w).map(|p| ((p / 5 + i) % 13) as u8).collect();
+                vec![
+                    encode_image(ImageCodec::Lz4, &rgb, h, w, 3).unwrap(),
+                    encode_mask(MaskCodec::Segv1, &m, MaskShape::new(h, w), 13).unwrap(),
+                ]
+            })
+            .collect();
+        assert!(obs.len() * 4 * (h * w) as usize > 2 * PARALLEL_MIN);
+        // The reference goes through uint8 tensors, torch's permute and cat,
+        // and preprocess (the path a GPU takes).
+        let reference = decode_batch_at(&spec, &obs, Device::Cpu, MaskDecode::Device).unwrap();
+        let floats = decode_batch(&spec, &obs, Device::Cpu).unwrap();
+        assert_eq!(floats.kind(), Kind::Float);
+        assert!(floats.equal(&reference), "the one-pass float decode differs");
+        let low = decode_batch_as(&spec, &obs, Device::Cpu, MaskDecode::Host, Kind::BFloat16).unwrap();
+        assert_eq!(low.kind(), Kind::BFloat16);
+        assert!(low.equal(&reference.to_kind(Kind::BFloat16)), "bf16 must round as torch does");
+        assert!(!low.to_kind(Kind::Float).equal(&floats), "bf16 rounds some inputs");
+        // A damaged frame in the last thread's share is an error.
+        let mut bad = obs.clone();
+        let last = &mut bad[23][1];
+        last.data = last.data.slice(..last.data.len() - 1);
+        assert!(decode_batch(&spec, &bad, Device::Cpu).is_err());
+        assert!(decode_batch_as(&spec, &obs, Device::Cpu, MaskDecode::Host, Kind::Int64).is_err());
     }
 
     #[test]

@@ -155,7 +155,7 @@ fn throughput(
 
     // SB3 gets the same samples as [n_steps, 1 env, ...] float32, as its buffer holds them.
     let all: Vec<usize> = (0..n).collect();
-    let mb = r.minibatch(&all, Device::Cpu)?;
+    let mb = r.minibatch(&all, Device::Cpu, tch::Kind::Float)?;
     let step1 = |t: &Tensor| t.unsqueeze(1);
     let zeros = Tensor::zeros([n as i64, 1], (tch::Kind::Float, Device::Cpu));
     let tensors = [
