@@ -69,8 +69,15 @@ impl Rollout {
         Self { spec: Some(spec), frames_per_obs, ..Self::default() }
     }
 
-    fn spec(&self) -> Result<&NetworkSpec> {
+    /// The spec its observations decode for.
+    pub(crate) fn spec(&self) -> Result<&NetworkSpec> {
         self.spec.as_ref().ok_or_else(|| Error::Rollout("a rollout without a network spec".into()))
+    }
+
+    /// The encoded frames (to damage them in tests).
+    #[cfg(test)]
+    pub(crate) fn frames_mut(&mut self) -> &mut [EncodedFrame] {
+        &mut self.frames
     }
 
     /// Samples held.

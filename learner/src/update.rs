@@ -1,6 +1,12 @@
 //! One PPO update over a rollout: `n_epochs` passes of shuffled minibatches
 //! (the last one partial, as SB3's `RolloutBuffer.get`), observations
 //! decoded per minibatch, metrics averaged the way SB3 logs them.
+//!
+//! With a GPU, decoding runs one minibatch ahead on its own thread
+//! ([`Decoding::Ahead`]), so the host decodes while the device steps. On the
+//! CPU the step already uses every core: overlapping measured no faster on
+//! the 2-core dev machine (the decoding thread took twice as long, and the
+//! steps as much longer), so there it decodes in line.
 
 use std::time::Instant;
 
@@ -26,8 +32,12 @@ pub struct UpdateStats {
     pub learning_rate: f64,
     /// The clip range used.
     pub clip_range: f64,
-    /// Seconds spent decoding observations.
+    /// Seconds the gradient steps waited for decoded minibatches (the
+    /// decoding on the update's critical path).
     pub decode_seconds: f64,
+    /// Seconds the decoding thread spent decoding (mostly overlapped with
+    /// the gradient steps).
+    pub decode_busy_seconds: f64,
     /// Seconds of the whole update.
     pub seconds: f64,
 }
@@ -43,7 +53,24 @@ pub fn permutation(n: usize, rng: &mut SplitMix64) -> Vec<usize> {
     v
 }
 
-/// Runs PPO's epochs on `rollout` after `steps_done` environment steps.
+/// When minibatches are decoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Decoding {
+    /// Right before each gradient step, on the stepping thread.
+    Inline,
+    /// One minibatch ahead, on a thread of its own.
+    Ahead,
+}
+
+impl Decoding {
+    /// [`Decoding::Ahead`] when the steps run on a GPU, else inline.
+    pub fn for_device(device: Device) -> Self {
+        if device.is_cuda() { Self::Ahead } else { Self::Inline }
+    }
+}
+
+/// Runs PPO's epochs on `rollout` after `steps_done` environment steps,
+/// decoding as [`Decoding::for_device`] picks.
 pub fn update(
     policy: &Policy,
     adam: &mut Adam,
@@ -53,21 +80,57 @@ pub fn update(
     rng: &mut SplitMix64,
     device: Device,
 ) -> Result<UpdateStats> {
+    update_decoding(policy, adam, rollout, config, steps_done, rng, device, Decoding::for_device(device))
+}
+
+/// [`update`] with the decoding chosen by the caller.
+#[allow(clippy::too_many_arguments)]
+pub fn update_decoding(
+    policy: &Policy,
+    adam: &mut Adam,
+    rollout: &Rollout,
+    config: &PpoConfig,
+    steps_done: u64,
+    rng: &mut SplitMix64,
+    device: Device,
+    decoding: Decoding,
+) -> Result<UpdateStats> {
     let started = Instant::now();
     let (lr, clip) = config.schedules(steps_done);
     adam.lr = lr;
     let params = trainable(policy);
     let n = rollout.len();
     let batch = (config.batch_size as usize).clamp(1, n.max(1));
+    // Every epoch's order is drawn up front, so the generator advances the
+    // same way whatever the decoding thread's timing.
+    let orders: Vec<Vec<usize>> = (0..config.n_epochs).map(|_| permutation(n, rng)).collect();
+    let batches: Vec<&[usize]> = orders.iter().flat_map(|o| o.chunks(batch)).collect();
+    let kind = policy.input_kind();
     let mut sum = StepStats::default();
     let mut count = 0u32;
-    let mut decode = 0.0;
-    'epochs: for _ in 0..config.n_epochs {
-        for idx in permutation(n, rng).chunks(batch) {
+    let (mut waited, mut busy) = (0.0, 0.0);
+    let decode = |idx: &[usize]| {
+        let t = Instant::now();
+        (rollout.minibatch(idx, device, kind), t.elapsed().as_secs_f64())
+    };
+    std::thread::scope(|s| -> Result<()> {
+        let mut decoded: Box<dyn Iterator<Item = _>> = match decoding {
+            Decoding::Inline => Box::new(batches.into_iter().map(decode)),
+            Decoding::Ahead => {
+                // One decoded minibatch queued while the next decodes: two
+                // batches of memory at most. The decoder stops when the
+                // steps stop listening.
+                let (tx, rx) = std::sync::mpsc::sync_channel(1);
+                s.spawn(move || batches.into_iter().map(decode).try_for_each(|d| tx.send(d)));
+                Box::new(rx.into_iter())
+            }
+        };
+        loop {
             let t = Instant::now();
-            let mb = rollout.minibatch(idx, device, policy.input_kind())?;
-            decode += t.elapsed().as_secs_f64();
-            let Some(s) = step(policy, adam, &params, &mb, config, clip) else { break 'epochs };
+            let Some((mb, took)) = decoded.next() else { return Ok(()) };
+            waited += t.elapsed().as_secs_f64();
+            busy += took;
+            let Some(s) = step(policy, adam, &params, &mb?, config, clip) else { return Ok(()) };
             sum.policy_gradient_loss += s.policy_gradient_loss;
             sum.value_loss += s.value_loss;
             sum.entropy_loss += s.entropy_loss;
@@ -76,7 +139,7 @@ pub fn update(
             sum.loss = s.loss;
             count += 1;
         }
-    }
+    })?;
     let k = f64::from(count.max(1));
     let mean = StepStats {
         policy_gradient_loss: sum.policy_gradient_loss / k,
@@ -92,7 +155,90 @@ pub fn update(
         explained_variance: explained_variance(&rollout.values, &rollout.returns),
         learning_rate: lr,
         clip_range: clip,
-        decode_seconds: decode,
+        decode_seconds: waited,
+        decode_busy_seconds: busy,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::buffer::Carry;
+    use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
+    use segdoom_policy::{NetworkSpec, Precision, Representation};
+    use segdoom_proto::v1::Step;
+    use tch::Tensor;
+
+    /// 40 steps of 36x36 masks, with rewards, actions and behaviour values.
+    fn rollout() -> Rollout {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 36);
+        let steps: Vec<Step> = (0..40u32)
+            .map(|i| {
+                let m: Vec<u8> = (0..36 * 36u32).map(|p| ((p / 36 + p % 36 + i) / 7 % 13) as u8).collect();
+                Step {
+                    frames: vec![encode_mask(MaskCodec::Segv1, &m, MaskShape::new(36, 36), 13).unwrap()],
+                    action: i % 5,
+                    reward: if i % 9 == 0 { 1.0 } else { 0.0 },
+                    log_prob: -2.9,
+                    value: 0.1 * (i % 4) as f32,
+                    episode_start: i == 0,
+                    ..Step::default()
+                }
+            })
+            .collect();
+        let mut r = Rollout::new(spec);
+        r.add_stream(&steps, 0.0, &mut Carry::default(), 0.99, 0.95).unwrap();
+        r
+    }
+
+    fn run(r: &Rollout, decoding: Decoding) -> Result<(UpdateStats, Vec<(String, Tensor)>)> {
+        run_at(r, decoding, Precision::F32)
+    }
+
+    fn run_at(r: &Rollout, decoding: Decoding, precision: Precision) -> Result<(UpdateStats, Vec<(String, Tensor)>)> {
+        let mut policy = Policy::new(r.spec()?.clone(), Device::Cpu, 3).unwrap();
+        policy.set_precision(precision);
+        let config = PpoConfig { batch_size: 8, n_epochs: 2, ..PpoConfig::default() };
+        let mut adam = Adam::new(1e-3);
+        let stats = update_decoding(&policy, &mut adam, r, &config, 0, &mut SplitMix64(5), Device::Cpu, decoding)?;
+        Ok((stats, trainable(&policy)))
+    }
+
+    #[test]
+    fn decoding_ahead_trains_exactly_as_inline() {
+        let r = rollout();
+        let (inline, w_inline) = run(&r, Decoding::Inline).unwrap();
+        let (ahead, w_ahead) = run(&r, Decoding::Ahead).unwrap();
+        assert_eq!(inline.gradient_steps, 10, "2 epochs of 5 minibatches");
+        assert_eq!((inline.gradient_steps, inline.mean), (ahead.gradient_steps, ahead.mean));
+        let initial = trainable(&Policy::new(r.spec().unwrap().clone(), Device::Cpu, 3).unwrap());
+        let mut moved = false;
+        for (((name, a), (_, b)), (_, w0)) in w_inline.iter().zip(&w_ahead).zip(&initial) {
+            assert!(a.equal(b), "{name} differs between inline and ahead decoding");
+            moved |= !a.equal(w0);
+        }
+        assert!(moved, "the update must change the weights");
+        assert!(ahead.decode_busy_seconds > 0.0 && inline.decode_seconds > 0.0);
+        // A bf16 extractor gets bf16 minibatches and trains the float32 weights
+        // close to, but not exactly as, float32.
+        let (low, w_low) = run_at(&r, Decoding::Ahead, Precision::Bf16).unwrap();
+        assert_eq!(low.gradient_steps, 10);
+        for (name, w) in &w_low {
+            assert_eq!(w.kind(), tch::Kind::Float, "{name}");
+        }
+        let differ = w_low.iter().zip(&w_inline).any(|((_, a), (_, b))| !a.equal(b));
+        assert!(differ, "bf16 must not be the float32 path");
+        assert!((low.mean.value_loss - inline.mean.value_loss).abs() < 0.05 * inline.mean.value_loss.abs().max(1e-3));
+    }
+
+    #[test]
+    fn a_damaged_frame_fails_the_update_either_way() {
+        let mut r = rollout();
+        let f = &mut r.frames_mut()[17];
+        f.data = f.data.slice(..f.data.len() / 2);
+        for decoding in [Decoding::Inline, Decoding::Ahead] {
+            assert!(run(&r, decoding).is_err(), "{decoding:?}");
+        }
+    }
 }

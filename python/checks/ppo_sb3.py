@@ -27,7 +27,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from stable_baselines3 import PPO
-from stable_baselines3.common.logger import configure
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import DummyVecEnv
 from torch import nn
@@ -97,7 +97,8 @@ def main():
                 r["episode_starts"][t].numpy(), r["values"][t].clone(), r["log_probs"][t].clone())
     buf.compute_returns_and_advantage(last_values=r["last_values"].clone(), dones=r["dones"].numpy())
     advantages, returns = buf.advantages.copy(), buf.returns.copy()
-    model.set_logger(configure(None, []))
+    # No outputs, and no folder: configure(None, ...) would create /tmp/SB3-<date>.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     started = time.perf_counter()
     model.train()
     if case.get("time"):

@@ -47,6 +47,10 @@ pub struct LearnerBenchArgs {
     /// Epochs over the samples.
     #[arg(long, default_value_t = 1)]
     epochs: u32,
+    /// Rounds of the throughput measurement (each: segdoom float32, segdoom
+    /// bf16, SB3, back to back); the tables give medians over the rounds.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    repeat: u32,
     /// Print JSON instead of tables.
     #[arg(long)]
     json: bool,
@@ -56,13 +60,34 @@ pub struct LearnerBenchArgs {
 struct ThroughputRow {
     representation: &'static str,
     samples: usize,
+    rounds: usize,
+    /// Medians over the rounds.
     segdoom_samples_per_second: f64,
     /// The same update with `precision = "bf16"`.
     segdoom_bf16_samples_per_second: f64,
     sb3_samples_per_second: f64,
+    /// Medians of each round's ratio to SB3 in that round, and their range.
     ratio: f64,
+    ratio_range: (f64, f64),
     bf16_ratio: f64,
+    bf16_ratio_range: (f64, f64),
+    /// Share of the update spent decoding minibatches (float32, bf16; on the
+    /// CPU decoding runs in line with the steps).
     decode_fraction: f64,
+    bf16_decode_fraction: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
+fn range(v: &[f64]) -> (f64, f64) {
+    v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)))
 }
 
 /// Plays `steps` per env with random actions and returns each env's steps.
@@ -128,7 +153,7 @@ fn rollout(spec: &NetworkSpec, streams: &[Vec<Step>], per_env: usize) -> anyhow:
     Ok(r)
 }
 
-/// Our update on the first `samples` samples, then SB3's on the same ones.
+/// Our update (float32 and bf16) and SB3's on the first `samples` samples, `repeat` rounds.
 fn throughput(
     name: &'static str,
     spec: &NetworkSpec,
@@ -148,10 +173,6 @@ fn throughput(
         p.set_precision(precision);
         Ok(segdoom_learner::update::update(&p, &mut Adam::new(1e-3), &r, &config, 0, &mut SplitMix64(1), Device::Cpu)?)
     };
-    let stats = timed(Precision::F32)?;
-    let bf16 = timed(Precision::Bf16)?;
-    let ours = (n * args.epochs as usize) as f64 / stats.seconds;
-    let ours_bf16 = (n * args.epochs as usize) as f64 / bf16.seconds;
 
     // SB3 gets the same samples as [n_steps, 1 env, ...] float32, as its buffer holds them.
     let all: Vec<usize> = (0..n).collect();
@@ -171,6 +192,7 @@ fn throughput(
     let rollout_file = dir.path().join("r.safetensors");
     let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (*k, t)).collect();
     Tensor::write_safetensors(&refs, &rollout_file)?;
+    drop((tensors, mb));
     let case = serde_json::json!({
         "weights": weights, "rollout": rollout_file, "output": dir.path().join("out.safetensors"),
         "n_envs": 1, "n_steps": n, "batch_size": args.batch, "time": true, "threads": tch::get_num_threads(),
@@ -181,26 +203,49 @@ fn throughput(
     std::fs::write(&case_file, case.to_string())?;
     std::fs::write(dir.path().join("ppo_sb3.py"), PPO_SB3)?;
     std::fs::write(dir.path().join("policy_torch.py"), POLICY_TORCH)?;
-    let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
-        .arg(dir.path().join("ppo_sb3.py"))
-        .arg(&case_file)
-        .output()
-        .context("cannot run the venv's python for SB3")?;
-    if !out.status.success() {
-        bail!("SB3 failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+    let sb3_seconds = || -> anyhow::Result<f64> {
+        let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
+            .arg(dir.path().join("ppo_sb3.py"))
+            .arg(&case_file)
+            .output()
+            .context("cannot run the venv's python for SB3")?;
+        if !out.status.success() {
+            bail!("SB3 failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+        }
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("SB3 output")?;
+        v["train_seconds"].as_f64().context("train_seconds")
+    };
+
+    // Rounds of the three back to back, so drift of the machine's speed
+    // reaches all three alike; each ratio compares runs of the same round.
+    let samples = (n * args.epochs as usize) as f64;
+    let (mut ours, mut low, mut sb3) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut wait, mut low_wait) = (Vec::new(), Vec::new());
+    for round in 0..args.repeat {
+        tracing::info!(round = round + 1, of = args.repeat, "segdoom f32, segdoom bf16, SB3");
+        let f = timed(Precision::F32)?;
+        let b = timed(Precision::Bf16)?;
+        ours.push(samples / f.seconds);
+        low.push(samples / b.seconds);
+        sb3.push(samples / sb3_seconds()?);
+        wait.push(f.decode_seconds / f.seconds);
+        low_wait.push(b.decode_seconds / b.seconds);
     }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("SB3 output")?;
-    let sb3_seconds = v["train_seconds"].as_f64().context("train_seconds")?;
-    let sb3 = (n * args.epochs as usize) as f64 / sb3_seconds;
+    let ratios: Vec<f64> = ours.iter().zip(&sb3).map(|(o, s)| o / s).collect();
+    let low_ratios: Vec<f64> = low.iter().zip(&sb3).map(|(o, s)| o / s).collect();
     Ok(ThroughputRow {
         representation: name,
         samples: n,
-        segdoom_samples_per_second: ours,
-        segdoom_bf16_samples_per_second: ours_bf16,
-        sb3_samples_per_second: sb3,
-        ratio: ours / sb3,
-        bf16_ratio: ours_bf16 / sb3,
-        decode_fraction: stats.decode_seconds / stats.seconds,
+        rounds: ours.len(),
+        ratio_range: range(&ratios),
+        bf16_ratio_range: range(&low_ratios),
+        ratio: median(ratios),
+        bf16_ratio: median(low_ratios),
+        segdoom_samples_per_second: median(ours),
+        segdoom_bf16_samples_per_second: median(low),
+        sb3_samples_per_second: median(sb3),
+        decode_fraction: median(wait),
+        bf16_decode_fraction: median(low_wait),
     })
 }
 
@@ -246,29 +291,37 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     println!("  target: <= 16 MiB for 16,384 samples");
     println!();
     println!(
-        "PPO update throughput, thesis network, batch {}, {} epoch(s), {} torch threads (both)",
+        "PPO update throughput, thesis network, batch {}, {} epoch(s), {} torch threads (both), median of {} rounds",
         args.batch,
         args.epochs,
-        tch::get_num_threads()
+        tch::get_num_threads(),
+        args.repeat
     );
     println!(
-        "{:<8} {:>8} {:>10} {:>11} {:>9} {:>7} {:>7} {:>10}",
-        "", "samples", "SB3/s", "segdoom/s", "bf16/s", "ratio", "bf16", "decoding"
+        "{:<8} {:>7} {:>6} {:>9} {:>6} {:>18} {:>18} {:>16}",
+        "", "samples", "SB3/s", "segdoom/s", "bf16/s", "ratio (range)", "bf16 (range)", "decoding f32/bf16"
     );
     for r in &rows {
+        let pct = |x: f64| 100.0 * x;
         println!(
-            "{:<8} {:>8} {:>10.0} {:>11.0} {:>9.0} {:>6.2}x {:>6.2}x {:>9.1}%",
+            "{:<8} {:>7} {:>6.0} {:>9.0} {:>6.0} {:>6.2}x ({:.2}-{:.2}) {:>6.2}x ({:.2}-{:.2}) {:>8.1}% / {:>4.1}%",
             r.representation,
             r.samples,
             r.sb3_samples_per_second,
             r.segdoom_samples_per_second,
             r.segdoom_bf16_samples_per_second,
             r.ratio,
+            r.ratio_range.0,
+            r.ratio_range.1,
             r.bf16_ratio,
-            100.0 * r.decode_fraction
+            r.bf16_ratio_range.0,
+            r.bf16_ratio_range.1,
+            pct(r.decode_fraction),
+            pct(r.bf16_decode_fraction)
         );
     }
     println!("SB3 and segdoom train in float32; bf16 is segdoom with precision = \"bf16\" (SB3 has no such mode)");
+    println!("decoding: share of each update spent turning stored frames into the minibatch tensor");
     println!("targets: >= 2x SB3; decoding <= 5 % of update time");
     Ok(())
 }
