@@ -11,7 +11,7 @@
 
 use std::time::Instant;
 
-use segdoom_learner::adam::{Adam, clip_grad_norm};
+use segdoom_learner::adam::{Adam, grad_norm_scale};
 use segdoom_learner::ppo::{Minibatch, PpoConfig, losses, trainable};
 use segdoom_policy::{NetworkSpec, Policy, Precision, Representation};
 use tch::{Device, Kind, Tensor};
@@ -49,27 +49,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             returns: Tensor::randn([n], cpu),
         };
         let config = PpoConfig::default();
-        // forward + losses, backward, clip, adam
+        let inputs = policy.gradient_inputs(&params);
+        // forward + losses, backward, clip, adam (as ppo::step runs them)
         let mut total = [0f64; 4];
         for i in 0..WARMUP + iters {
             let mut t = [0f64; 4];
             let s = Instant::now();
             let (loss, _) = losses(&policy, &mb, &config, config.clip_range);
             t[0] = s.elapsed().as_secs_f64();
-            for (_, p) in &params {
-                let mut g = p.grad();
-                if g.defined() {
-                    let _ = g.zero_();
-                }
-            }
             let s = Instant::now();
-            loss.backward();
+            let grads = Tensor::f_run_backward(&[&loss], &inputs, false, false)?;
             t[1] = s.elapsed().as_secs_f64();
             let s = Instant::now();
-            clip_grad_norm(&params, config.max_grad_norm);
+            let (_, scale) = grad_norm_scale(&grads, config.max_grad_norm);
             t[2] = s.elapsed().as_secs_f64();
             let s = Instant::now();
-            adam.step(&params);
+            adam.step_with(&params, &grads, scale, policy.low_precision_copies());
             t[3] = s.elapsed().as_secs_f64();
             if i >= WARMUP {
                 total.iter_mut().zip(t).for_each(|(a, b)| *a += b);

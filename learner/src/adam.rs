@@ -38,30 +38,60 @@ impl Adam {
         self.step
     }
 
-    /// One update of every parameter that has a gradient.
+    /// One update of every parameter that has a gradient (`p.grad()`).
     pub fn step(&mut self, params: &[(String, Tensor)]) {
+        let grads: Vec<Tensor> = params.iter().map(|(_, p)| p.grad()).collect();
+        self.step_with(params, &grads, 1.0, &[]);
+    }
+
+    /// One update of each of `params` from its gradient in `grads` (the same
+    /// order; undefined ones are skipped), multiplied by `scale` first: the
+    /// coefficient of [`grad_norm_scale`], applied here rather than in a
+    /// pass of its own, with the same float32 product `clip_grad_norm_`
+    /// leaves. A gradient may be bfloat16 (the gradient of a bf16 copy:
+    /// `Policy::low_precision_copies`); each parameter named in `copies` gets
+    /// its copy rewritten from the updated value.
+    pub fn step_with(
+        &mut self,
+        params: &[(String, Tensor)],
+        grads: &[Tensor],
+        scale: f64,
+        copies: &[(String, Tensor)],
+    ) {
         self.step += 1;
         let bc1 = 1.0 - self.beta1.powi(self.step as i32);
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
         let step_size = self.lr / bc1;
         let bc2_sqrt = bc2.sqrt();
         tch::no_grad(|| {
-            for (name, p) in params {
-                let g = p.grad();
+            for ((name, p), g) in params.iter().zip(grads) {
                 if !g.defined() {
                     continue;
                 }
                 let m = self.exp_avg.entry(name.clone()).or_insert_with(|| p.zeros_like());
                 let v = self.exp_avg_sq.entry(name.clone()).or_insert_with(|| p.zeros_like());
-                let h =
-                    Hyper { w1: 1.0 - self.beta1, beta2: self.beta2, eps: self.eps, bc2_sqrt, neg_step: -step_size };
-                if !fused_cpu_step(p, &g, m, v, &h) {
+                let h = Hyper {
+                    w1: 1.0 - self.beta1,
+                    beta2: self.beta2,
+                    eps: self.eps,
+                    bc2_sqrt,
+                    neg_step: -step_size,
+                    scale,
+                };
+                let copy = copies.iter().find(|(n, _)| n == name).map(|(_, c)| c);
+                if !fused_cpu_step(p, g, m, v, copy, &h) {
+                    let g = g.to_kind(p.kind());
+                    let g = if scale == 1.0 { g } else { g.g_mul_scalar(scale) };
                     // exp_avg.lerp_(grad, 1 - beta1), as torch does.
                     let _ = m.lerp_(&g, h.w1);
                     let _ = v.g_mul_scalar_(self.beta2).addcmul_(&g, &g.g_mul_scalar(1.0 - self.beta2));
                     let denom = (v.sqrt() / bc2_sqrt) + self.eps;
                     let mut p = p.shallow_clone();
                     let _ = p.addcdiv_(&m.g_mul_scalar(-step_size), &denom);
+                    if let Some(c) = copy {
+                        let mut c = c.shallow_clone();
+                        c.copy_(&p);
+                    }
                 }
             }
         });
@@ -119,86 +149,144 @@ struct Hyper {
     eps: f64,
     bc2_sqrt: f64,
     neg_step: f64,
+    /// The gradient's factor (1 leaves it exact).
+    scale: f64,
 }
 
 /// Elements below which splitting an update over threads costs more than it saves.
 const PARALLEL_MIN: usize = 1 << 16;
 
+/// A gradient element the fused step reads: float32, or bfloat16's bits.
+trait GradElem: Copy + Send + Sync {
+    fn value(self) -> f32;
+}
+
+impl GradElem for f32 {
+    fn value(self) -> f32 {
+        self
+    }
+}
+
+impl GradElem for u16 {
+    fn value(self) -> f32 {
+        f32::from_bits(u32::from(self) << 16)
+    }
+}
+
 /// Adam on float32 CPU tensors in one pass over memory: torch's
 /// single-tensor Adam makes seven passes and five temporaries per
 /// parameter, which made it ~14 % of a PPO step on the thesis network (its
 /// 25,088 x 128 feature layer alone holds 3.2M weights). Same arithmetic,
-/// element by element, in the order torch's ops apply it. Returns `false`
-/// (touching nothing) unless all four tensors are contiguous float32 CPU
-/// tensors of one size, for the tensor-op path to handle.
-fn fused_cpu_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, h: &Hyper) -> bool {
+/// element by element, in the order torch's ops apply it. The gradient may
+/// be bfloat16, and the pass also writes the parameter's bfloat16 `copy`
+/// when it has one. Returns `false` (touching nothing) unless every tensor
+/// is a contiguous CPU tensor of one size (float32, the gradient and copy
+/// as said), for the tensor-op path to handle.
+fn fused_cpu_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, copy: Option<&Tensor>, h: &Hyper) -> bool {
     let n = p.numel();
-    let ok =
-        |t: &Tensor| t.device() == tch::Device::Cpu && t.kind() == Kind::Float && t.is_contiguous() && t.numel() == n;
-    if !(ok(p) && ok(g) && ok(m) && ok(v)) || n == 0 {
+    let ok = |t: &Tensor, kinds: &[Kind]| {
+        t.device() == tch::Device::Cpu && kinds.contains(&t.kind()) && t.is_contiguous() && t.numel() == n
+    };
+    let f32s = [Kind::Float];
+    if !(ok(p, &f32s) && ok(g, &[Kind::Float, Kind::BFloat16]) && ok(m, &f32s) && ok(v, &f32s)) || n == 0 {
         return false;
     }
-    let ptrs = [p.data_ptr(), g.data_ptr(), m.data_ptr(), v.data_ptr()];
-    if (0..4).any(|i| (i + 1..4).any(|j| ptrs[i] == ptrs[j])) {
+    if copy.is_some_and(|c| !ok(c, &[Kind::BFloat16])) {
         return false;
     }
-    // SAFETY: the four tensors are contiguous float32 CPU tensors of `n`
-    // elements (checked above) with distinct storages (a gradient and
-    // moments created by `zeros_like` never share the parameter's), and no
-    // other code touches them while `no_grad` holds this step.
-    let (p, g, m, v) = unsafe {
+    let mut ptrs = vec![p.data_ptr(), g.data_ptr(), m.data_ptr(), v.data_ptr()];
+    ptrs.extend(copy.map(Tensor::data_ptr));
+    if (0..ptrs.len()).any(|i| (i + 1..ptrs.len()).any(|j| ptrs[i] == ptrs[j])) {
+        return false;
+    }
+    // SAFETY: every tensor is a contiguous CPU tensor of `n` elements of the
+    // kind its slice reads (checked above) with distinct storages (a
+    // gradient, moments created by `zeros_like` and a bf16 copy never share
+    // the parameter's), and no other code touches them while `no_grad`
+    // holds this step.
+    let (p, m, v, low) = unsafe {
         (
             std::slice::from_raw_parts_mut(ptrs[0].cast::<f32>(), n),
-            std::slice::from_raw_parts(ptrs[1].cast::<f32>().cast_const(), n),
             std::slice::from_raw_parts_mut(ptrs[2].cast::<f32>(), n),
             std::slice::from_raw_parts_mut(ptrs[3].cast::<f32>(), n),
+            match ptrs.get(4) {
+                Some(c) => std::slice::from_raw_parts_mut(c.cast::<u16>(), n),
+                None => &mut [][..],
+            },
         )
     };
-    let threads = (tch::get_num_threads().max(1) as usize).min(n.div_ceil(PARALLEL_MIN)).max(1);
-    if threads == 1 {
-        adam_slices(p, g, m, v, h);
-        return true;
+    if g.kind() == Kind::BFloat16 {
+        // SAFETY: as above; bfloat16 elements are 2 bytes.
+        let g = unsafe { std::slice::from_raw_parts(ptrs[1].cast::<u16>().cast_const(), n) };
+        adam_threads(p, g, m, v, low, h);
+    } else {
+        // SAFETY: as above.
+        let g = unsafe { std::slice::from_raw_parts(ptrs[1].cast::<f32>().cast_const(), n) };
+        adam_threads(p, g, m, v, low, h);
     }
-    let chunk = n.div_ceil(threads);
-    std::thread::scope(|s| {
-        for (((p, g), m), v) in
-            p.chunks_mut(chunk).zip(g.chunks(chunk)).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk))
-        {
-            s.spawn(move || adam_slices(p, g, m, v, h));
-        }
-    });
     true
 }
 
-fn adam_slices(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], h: &Hyper) {
+/// [`adam_slices`] split over libtorch's thread count.
+fn adam_threads<G: GradElem>(p: &mut [f32], g: &[G], m: &mut [f32], v: &mut [f32], low: &mut [u16], h: &Hyper) {
+    let n = p.len();
+    let threads = (tch::get_num_threads().max(1) as usize).min(n.div_ceil(PARALLEL_MIN)).max(1);
+    if threads == 1 {
+        adam_slices(p, g, m, v, low, h);
+        return;
+    }
+    let chunk = n.div_ceil(threads);
+    let lows: Vec<&mut [u16]> =
+        if low.is_empty() { (0..threads).map(|_| &mut [][..]).collect() } else { low.chunks_mut(chunk).collect() };
+    std::thread::scope(|s| {
+        for ((((p, g), m), v), low) in
+            p.chunks_mut(chunk).zip(g.chunks(chunk)).zip(m.chunks_mut(chunk)).zip(v.chunks_mut(chunk)).zip(lows)
+        {
+            s.spawn(move || adam_slices(p, g, m, v, low, h));
+        }
+    });
+}
+
+/// The update of slices of one parameter; `low` (empty, or the parameter's
+/// length) receives the updated values in bfloat16.
+fn adam_slices<G: GradElem>(p: &mut [f32], g: &[G], m: &mut [f32], v: &mut [f32], low: &mut [u16], h: &Hyper) {
     let (w1, b2, c2) = (h.w1 as f32, h.beta2 as f32, (1.0 - h.beta2) as f32);
-    let (bc2_sqrt, eps, neg_step) = (h.bc2_sqrt as f32, h.eps as f32, h.neg_step as f32);
-    for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+    let (bc2_sqrt, eps, neg_step, scale) = (h.bc2_sqrt as f32, h.eps as f32, h.neg_step as f32, h.scale as f32);
+    let one = |p: &mut f32, g: G, m: &mut f32, v: &mut f32| {
+        let g = g.value() * scale;
         // lerp_(g, w1) with w1 < 0.5: m + w1 * (g - m).
         *m += w1 * (g - *m);
         // mul_(beta2).addcmul_(g, g * (1 - beta2)).
         *v = *v * b2 + g * (g * c2);
         // addcdiv_(m * -step, sqrt(v) / sqrt(bc2) + eps).
         *p += (*m * neg_step) / (v.sqrt() / bc2_sqrt + eps);
+    };
+    let params = p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut());
+    if low.is_empty() {
+        params.for_each(|(((p, &g), m), v)| one(p, g, m, v));
+    } else {
+        params.zip(low.iter_mut()).for_each(|((((p, &g), m), v), low)| {
+            one(p, g, m, v);
+            *low = segdoom_policy::bf16_bits(*p);
+        });
     }
 }
 
-/// Scales the gradients so their global L2 norm is at most `max_norm`, as
-/// `torch.nn.utils.clip_grad_norm_`; returns the norm before clipping.
-pub fn clip_grad_norm(params: &[(String, Tensor)], max_norm: f64) -> f64 {
+/// The global L2 norm of `grads` (undefined ones skipped) and the factor
+/// that brings it down to `max_norm`, as `torch.nn.utils.clip_grad_norm_`
+/// computes them (1 when it is within): `(norm, scale)`. The scaling itself
+/// is [`Adam::step_with`]'s.
+pub fn grad_norm_scale(grads: &[Tensor], max_norm: f64) -> (f64, f64) {
     tch::no_grad(|| {
-        let grads: Vec<Tensor> = params.iter().map(|(_, p)| p.grad()).filter(Tensor::defined).collect();
-        if grads.is_empty() {
-            return 0.0;
+        // A bfloat16 gradient's norm accumulates and comes back in float32.
+        let norm =
+            |g: &Tensor| if g.kind() == Kind::Float { g.norm() } else { g.norm_scalaropt_dtype(2.0, Kind::Float) };
+        let norms: Vec<Tensor> = grads.iter().filter(|g| g.defined()).map(norm).collect();
+        if norms.is_empty() {
+            return (0.0, 1.0);
         }
-        let norms: Vec<Tensor> = grads.iter().map(|g| g.norm()).collect();
-        let total = Tensor::stack(&norms, 0).norm();
-        let coef = (max_norm / (f64::try_from(&total).unwrap_or(f64::NAN) + 1e-6)).min(1.0);
-        for g in &grads {
-            let mut g = g.shallow_clone();
-            let _ = g.g_mul_scalar_(coef);
-        }
-        f64::try_from(&total).unwrap_or(f64::NAN)
+        let total = f64::try_from(Tensor::stack(&norms, 0).norm()).unwrap_or(f64::NAN);
+        (total, (max_norm / (total + 1e-6)).min(1.0))
     })
 }
 
@@ -223,7 +311,8 @@ mod tests {
                     let _ = g.zero_();
                 }
                 (x * x * x).sum(x.kind()).backward();
-                a.step(p);
+                // A clip factor, applied inside the step on both paths.
+                a.step_with(p, &[x.grad()], 0.37, &[]);
             }
         }
         let diff = f64::try_from((x32.to_kind(Kind::Double) - &x64).abs().max()).unwrap();
@@ -233,6 +322,30 @@ mod tests {
         let m32 = &a32.state()[1].1;
         let m64 = &a64.state()[1].1;
         assert!(m32.to_kind(Kind::Double).allclose(m64, 1e-4, 1e-5, false), "first moments agree");
+    }
+
+    #[test]
+    fn bf16_gradients_and_copies() {
+        // A bfloat16 gradient steps exactly as its float32 value does, and
+        // the copy is the updated parameter rounded as torch rounds: on the
+        // fused path (float32, split over threads) and the tensor-op path
+        // (float64).
+        for kind in [Kind::Float, Kind::Double] {
+            let n = 3 * PARALLEL_MIN as i64 + 5;
+            let init = Tensor::randn([n], (kind, tch::Device::Cpu));
+            let g = Tensor::randn([n], (Kind::Float, tch::Device::Cpu)).to_kind(Kind::BFloat16);
+            let (a, b) = (init.copy(), init.copy());
+            let copy = init.to_kind(Kind::BFloat16);
+            let copies = [("w".to_string(), copy.shallow_clone())];
+            let (mut adam_a, mut adam_b) = (Adam::new(1e-2), Adam::new(1e-2));
+            for _ in 0..2 {
+                adam_a.step_with(&[("w".into(), a.shallow_clone())], &[g.shallow_clone()], 0.8, &copies);
+                adam_b.step_with(&[("w".into(), b.shallow_clone())], &[g.to_kind(kind)], 0.8, &[]);
+            }
+            assert!(a.equal(&b), "{kind:?}: a bf16 gradient must step as its value");
+            assert!(!a.equal(&init), "{kind:?}: the step moved it");
+            assert!(copy.equal(&a.to_kind(Kind::BFloat16)), "{kind:?}: the copy is not the parameter rounded");
+        }
     }
 
     #[test]
@@ -262,13 +375,20 @@ mod tests {
 
     #[test]
     fn clipping_matches_torch() {
-        let a = Tensor::from_slice(&[3.0f32]).set_requires_grad(true);
-        let b = Tensor::from_slice(&[4.0f32]).set_requires_grad(true);
-        (&a * 3.0 + &b * 4.0).sum(Kind::Float).backward(); // grads 3, 4: norm 5
-        let params = vec![("a".into(), a.shallow_clone()), ("b".into(), b.shallow_clone())];
-        let norm = clip_grad_norm(&params, 0.5);
+        // Gradients 3 and 4: norm 5, scaled to 0.5.
+        let grads = [Tensor::from_slice(&[3.0f32]), Tensor::from_slice(&[4.0f32])];
+        let (norm, scale) = grad_norm_scale(&grads, 0.5);
         assert!((norm - 5.0).abs() < 1e-5);
-        let ga = f64::try_from(&a.grad()).unwrap();
-        assert!((ga - 3.0 * 0.5 / (5.0 + 1e-6)).abs() < 1e-6, "{ga}");
+        assert!((scale - 0.5 / (5.0 + 1e-6)).abs() < 1e-9, "{scale}");
+        assert_eq!(grad_norm_scale(&grads, 10.0).1, 1.0, "within the limit nothing is scaled");
+        // Adam with the factor equals Adam on the scaled gradient (torch
+        // scales in place, then steps).
+        let (x, y) = (Tensor::from_slice(&[1.0f32, -2.0]), Tensor::from_slice(&[1.0f32, -2.0]));
+        let g = Tensor::from_slice(&[3.0f32, 4.0]);
+        let (mut a, mut b) = (Adam::new(0.1), Adam::new(0.1));
+        a.step_with(&[("x".into(), x.shallow_clone())], &[g.shallow_clone()], scale, &[]);
+        b.step_with(&[("x".into(), y.shallow_clone())], &[g.g_mul_scalar(scale)], 1.0, &[]);
+        assert!(x.equal(&y), "{x:?} against {y:?}");
+        assert!(!x.equal(&Tensor::from_slice(&[1.0f32, -2.0])), "the step moved them");
     }
 }

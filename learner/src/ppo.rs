@@ -10,7 +10,8 @@ use tch::{Kind, Tensor};
 use segdoom_policy::Policy;
 use segdoom_policy::net::{entropy, log_prob};
 
-use crate::adam::{Adam, clip_grad_norm};
+use crate::Result;
+use crate::adam::{Adam, grad_norm_scale};
 
 /// PPO hyperparameters. Defaults are the thesis' (SB3's where the thesis
 /// kept them), DESIGN.md section 5.
@@ -172,6 +173,10 @@ pub fn trainable(policy: &Policy) -> Vec<(String, Tensor)> {
 }
 
 /// One gradient step on a minibatch; `None` when `target_kl` stops the update.
+///
+/// The gradients come back from autograd as fresh tensors instead of
+/// accumulating into each parameter's `.grad` (torch's `autograd.grad`):
+/// no zeroing pass and no add into the zeros, the same values.
 pub fn step(
     policy: &Policy,
     adam: &mut Adam,
@@ -179,21 +184,15 @@ pub fn step(
     mb: &Minibatch,
     config: &PpoConfig,
     clip_range: f64,
-) -> Option<StepStats> {
+) -> Result<Option<StepStats>> {
     let (loss, stats) = losses(policy, mb, config, clip_range);
     if config.target_kl.is_some_and(|t| stats.approx_kl > 1.5 * t) {
-        return None;
+        return Ok(None);
     }
-    for (_, p) in params {
-        let mut g = p.grad();
-        if g.defined() {
-            let _ = g.zero_();
-        }
-    }
-    loss.backward();
-    clip_grad_norm(params, config.max_grad_norm);
-    adam.step(params);
-    Some(stats)
+    let grads = Tensor::f_run_backward(&[&loss], &policy.gradient_inputs(params), false, false)?;
+    let (_, scale) = grad_norm_scale(&grads, config.max_grad_norm);
+    adam.step_with(params, &grads, scale, policy.low_precision_copies());
+    Ok(Some(stats))
 }
 
 #[cfg(test)]

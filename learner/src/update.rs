@@ -130,7 +130,7 @@ pub fn update_decoding(
             let Some((mb, took)) = decoded.next() else { return Ok(()) };
             waited += t.elapsed().as_secs_f64();
             busy += took;
-            let Some(s) = step(policy, adam, &params, &mb?, config, clip) else { return Ok(()) };
+            let Some(s) = step(policy, adam, &params, &mb?, config, clip)? else { return Ok(()) };
             sum.policy_gradient_loss += s.policy_gradient_loss;
             sum.value_loss += s.value_loss;
             sum.entropy_loss += s.entropy_loss;

@@ -158,6 +158,23 @@ struct Cnn {
     bn: nn::BatchNorm,
 }
 
+/// The variables of the extractor's convolutions and feature layer, by name,
+/// in the order [`Cnn::forward_t`] takes them: weight and bias of each.
+fn matmul_weights(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+    let vars = vs.variables();
+    let names =
+        (0..3).map(|i| format!("features_extractor.cnn.{}", 3 * i)).chain(["features_extractor.linear.0".into()]);
+    names
+        .flat_map(|layer| ["weight", "bias"].map(|w| format!("{layer}.{w}")))
+        .filter_map(|name| vars.get(&name).map(|t| (name, t.shallow_clone())))
+        .collect()
+}
+
+/// A bfloat16 leaf copy of `t` that gradients stop at.
+fn low_copy(t: &Tensor) -> Tensor {
+    t.detach().to_kind(Kind::BFloat16).set_requires_grad(true)
+}
+
 impl Cnn {
     fn new(p: &nn::Path, spec: &NetworkSpec, seeder: &mut Seeder) -> Result<Self> {
         let cnn = p / "features_extractor" / "cnn";
@@ -183,19 +200,25 @@ impl Cnn {
         })
     }
 
-    fn forward_t(&self, x: &Tensor, train: bool, precision: Precision) -> Tensor {
-        // bf16 casts the input and the float32 weights (to_kind is the tensor
-        // itself when the kind already matches, so float32 runs the layers'
-        // own ops on their own weights).
-        let kind = if precision == Precision::Bf16 { Kind::BFloat16 } else { Kind::Float };
-        let cast = |t: &Tensor| t.to_kind(kind);
-        let mut x = cast(x);
-        for ((conv, bn), &stride) in self.convs.iter().zip(&self.strides) {
-            let bias = conv.bs.as_ref().map(cast);
-            x = x.conv2d(&cast(&conv.ws), bias.as_ref(), [stride, stride], [0, 0], [1, 1], 1).apply_t(bn, train).relu();
+    /// `low`: bfloat16 copies of the weights ([`matmul_weights`]' order) to
+    /// compute the convolutions and the feature layer with; `None` runs them
+    /// in float32 on the weights themselves.
+    fn forward_t(&self, x: &Tensor, train: bool, low: Option<&[(String, Tensor)]>) -> Tensor {
+        // Layer i's weight and bias (the convolutions, then the feature layer).
+        let layer = |i: usize| -> (&Tensor, Option<&Tensor>) {
+            match low {
+                Some(l) => (&l[2 * i].1, l.get(2 * i + 1).map(|b| &b.1)),
+                None if i < self.convs.len() => (&self.convs[i].0.ws, self.convs[i].0.bs.as_ref()),
+                None => (&self.linear.ws, self.linear.bs.as_ref()),
+            }
+        };
+        let mut x = if low.is_some() { x.to_kind(Kind::BFloat16) } else { x.shallow_clone() };
+        for (i, ((_, bn), &stride)) in self.convs.iter().zip(&self.strides).enumerate() {
+            let (w, b) = layer(i);
+            x = x.conv2d(w, b, [stride, stride], [0, 0], [1, 1], 1).apply_t(bn, train).relu();
         }
-        let bias = self.linear.bs.as_ref().map(cast);
-        let x = x.flatten(1, -1).linear(&cast(&self.linear.ws), bias.as_ref());
+        let (w, b) = layer(self.convs.len());
+        let x = x.flatten(1, -1).linear(w, b);
         x.apply_t(&self.bn, train).relu().to_kind(Kind::Float)
     }
 }
@@ -229,6 +252,9 @@ pub struct PolicyOutput {
 pub struct Policy {
     spec: NetworkSpec,
     precision: Precision,
+    /// With bf16: bfloat16 copies of the extractor's matmul weights, by the
+    /// weight's name ([`Policy::low_precision_copies`]).
+    low: Vec<(String, Tensor)>,
     vs: nn::VarStore,
     cnn: Option<Cnn>,
     pi: Head,
@@ -262,7 +288,7 @@ impl Policy {
         // SB3 gains: 0.01 for the action head (near-uniform start), 1 for value.
         let action_net = linear(&root / "action_net", width, i64::from(spec.num_actions), 0.01, seeder)?;
         let value_net = linear(&root / "value_net", width, 1, 1.0, seeder)?;
-        Ok(Self { spec, precision: Precision::F32, vs, cnn, pi, vf, action_net, value_net })
+        Ok(Self { spec, precision: Precision::F32, low: Vec::new(), vs, cnn, pi, vf, action_net, value_net })
     }
 
     /// Sets the arithmetic of the convolutional extractor (not saved with
@@ -270,6 +296,48 @@ impl Policy {
     /// this network's device.
     pub fn set_precision(&mut self, precision: Precision) {
         self.precision = precision.resolve(self.device());
+        self.low = match (self.precision, &self.cnn) {
+            (Precision::Bf16, Some(_)) => {
+                tch::no_grad(|| matmul_weights(&self.vs).into_iter().map(|(n, w)| (n, low_copy(&w))).collect())
+            }
+            _ => Vec::new(),
+        };
+    }
+
+    /// With bf16, the bfloat16 copies of the convolution and feature-layer
+    /// weights the extractor computes with, each named as the float32 weight
+    /// it copies; empty otherwise. They are leaves, so a backward pass gives
+    /// their gradients (the weights' own, in bfloat16) instead of casting
+    /// 3.2M feature-layer gradients back to float32, and the forward pass
+    /// casts no weight: together ~10 % of a bf16 step on the thesis network.
+    /// An optimiser that changes the weights writes the copies too
+    /// (`Adam::step_with`); anything else that does calls
+    /// [`Policy::refresh_low_precision`].
+    pub fn low_precision_copies(&self) -> &[(String, Tensor)] {
+        &self.low
+    }
+
+    /// Rewrites the bfloat16 copies from the float32 weights (rounded to
+    /// nearest even, as torch casts).
+    pub fn refresh_low_precision(&self) -> Result<()> {
+        let vars = self.vs.variables();
+        tch::no_grad(|| {
+            for (name, copy) in &self.low {
+                let mut copy = copy.shallow_clone();
+                let w = vars.get(name).ok_or_else(|| Error::Weights(format!("no variable {name} to copy")))?;
+                copy.f_copy_(w)?;
+            }
+            Ok(())
+        })
+    }
+
+    /// What a backward pass differentiates for `params` (named variables of
+    /// this network): each one's bfloat16 copy where it has one, else itself.
+    pub fn gradient_inputs(&self, params: &[(String, Tensor)]) -> Vec<Tensor> {
+        params
+            .iter()
+            .map(|(name, p)| self.low.iter().find(|(n, _)| n == name).map_or(p, |(_, c)| c).shallow_clone())
+            .collect()
     }
 
     /// The arithmetic of the convolutional extractor.
@@ -310,7 +378,7 @@ impl Policy {
     /// statistics for acting.
     pub fn forward_t(&self, obs: &Tensor, train: bool) -> PolicyOutput {
         let features = match &self.cnn {
-            Some(cnn) => cnn.forward_t(obs, train, self.precision),
+            Some(cnn) => cnn.forward_t(obs, train, (!self.low.is_empty()).then_some(&self.low[..])),
             None => obs.flatten(1, -1),
         };
         let logits = self.pi.forward(&features).apply(&self.action_net);
@@ -417,11 +485,12 @@ mod tests {
     }
 
     #[test]
-    fn bf16_extractor_tracks_f32_and_trains_the_f32_weights() {
+    fn bf16_extractor_tracks_f32_and_trains_through_its_copies() {
         let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(72, 128);
-        let mut p = Policy::new(spec, Device::Cpu, 3).expect("build");
+        let mut p = Policy::new(spec.clone(), Device::Cpu, 3).expect("build");
         let x = Tensor::rand([8, 1, 72, 128], (Kind::Float, Device::Cpu));
         let f32_out = p.forward_t(&x, true);
+        assert!(p.low_precision_copies().is_empty(), "float32 keeps no copies");
         p.set_precision(Precision::Bf16);
         let out = p.forward_t(&x, true);
         assert_eq!(out.logits.kind(), Kind::Float, "heads stay float32");
@@ -430,9 +499,30 @@ mod tests {
         let scale = f64::try_from(f32_out.values.abs().max()).expect("scalar");
         assert!(diff > 0.0, "the bf16 path must not be the f32 one");
         assert!(diff < 0.05 * scale.max(1e-3), "diff {diff} against values up to {scale}");
-        out.values.sum(Kind::Float).backward();
-        let w = &p.var_store().variables()["features_extractor.cnn.0.weight"];
-        assert_eq!(w.kind(), Kind::Float);
-        assert!(f64::try_from(w.grad().abs().sum(Kind::Float)).expect("scalar") > 0.0, "gradients reach f32 weights");
+        // It computes with bfloat16 copies of its matmul weights: the weights rounded.
+        let vars = p.var_store().variables();
+        let copies = p.low_precision_copies();
+        assert_eq!(copies.len(), 8, "3 convolutions and the feature layer, weight and bias each");
+        for (name, c) in copies {
+            assert_eq!(c.kind(), Kind::BFloat16, "{name}");
+            assert!(c.equal(&vars[name].to_kind(Kind::BFloat16)), "{name} is not its weight rounded");
+        }
+        // Gradients stop at the copies (bfloat16); the rest are float32.
+        let mut params: Vec<(String, Tensor)> = vars.into_iter().filter(|(_, t)| t.requires_grad()).collect();
+        params.sort_by(|a, b| a.0.cmp(&b.0));
+        let loss = out.values.sum(Kind::Float) + out.logits.sum(Kind::Float);
+        let grads = Tensor::run_backward(&[loss], &p.gradient_inputs(&params), false, false);
+        for ((name, _), g) in params.iter().zip(&grads) {
+            let copied = p.low_precision_copies().iter().any(|(n, _)| n == name);
+            assert_eq!(g.kind(), if copied { Kind::BFloat16 } else { Kind::Float }, "{name}");
+            assert!(f64::try_from(g.abs().sum(Kind::Float)).expect("scalar") > 0.0, "{name} got no gradient");
+        }
+        // New weights from outside refresh the copies.
+        let before = p.low_precision_copies()[0].1.copy();
+        let other = Policy::new(spec, Device::Cpu, 9).expect("build").to_safetensors().expect("bytes");
+        p.load_safetensors(&other).expect("load");
+        let (name, now) = &p.low_precision_copies()[0];
+        assert!(!now.equal(&before), "the copy must follow the loaded weights");
+        assert!(now.equal(&p.var_store().variables()[name].to_kind(Kind::BFloat16)));
     }
 }

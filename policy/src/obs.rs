@@ -10,7 +10,7 @@ use segdoom_codec::{COPY_ABOVE, FrameKind, append_spans, decode_frame};
 use segdoom_proto::v1::EncodedFrame;
 use tch::{Device, Kind, Tensor};
 
-use crate::{Error, NetworkSpec, Representation, Result};
+use crate::{Error, NetworkSpec, Representation, Result, bf16_bits};
 
 /// Scale of a class id in the input (thesis: id * 20, then / 255).
 pub const SS_SCALE: f64 = 20.0 / 255.0;
@@ -299,13 +299,6 @@ fn fill_observations<F: AsRef<[EncodedFrame]> + Sync, T: Copy + Send + Sync>(
         jobs.into_iter()
             .try_for_each(|j| j.join().unwrap_or_else(|_| Err(Error::Obs("a decoding thread panicked".into()))))
     })
-}
-
-/// The bits of `x` as bfloat16, rounded to nearest even (as torch and
-/// `c10::BFloat16` round); `x` is a finite input value here.
-fn bf16_bits(x: f32) -> u16 {
-    let bits = x.to_bits();
-    ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16
 }
 
 /// Rebuilds `[N, H, W]` uint8 masks on `device` from their spans

@@ -112,7 +112,8 @@ impl Policy {
     /// Loads weights into this network: every variable must be present with its
     /// shape; anything else except `num_batches_tracked` is an error.
     pub fn load_safetensors(&mut self, bytes: &[u8]) -> Result<()> {
-        load_var_store(self.var_store(), bytes, &[])
+        load_var_store(self.var_store(), bytes, &[])?;
+        self.refresh_low_precision()
     }
 
     /// The weights as the bus carries them: an encoded `PolicyWeights` of

@@ -110,7 +110,7 @@ pub struct TrainArgs {
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     config: Option<PathBuf>,
     /// A built-in preset instead of --config [default: quick]: quick (Map 1, SS,
-    /// 200k steps, ~45 min on 2 cores), cartpole, thesis-rgb,
+    /// 600k steps, ~35-40 min on 2 cores), cartpole, thesis-rgb,
     /// thesis-ss, thesis-rgb-ss, thesis-ss4 (the ViZDoom presets read
     /// ../shared/maps/segdoom relative to the working directory).
     #[arg(long)]
