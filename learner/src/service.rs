@@ -31,7 +31,7 @@ use crate::buffer::{Carry, Memory, Rollout};
 use crate::checkpoint::{self, State};
 use crate::metrics::Metrics;
 use crate::ppo::PpoConfig;
-use crate::update::{UpdateStats, update};
+use crate::update::{Decoding, UpdateStats, update};
 use crate::{Error, Result};
 
 /// How actors and the learner take turns.
@@ -332,7 +332,16 @@ pub fn run(
         }
         let (rollout, samples, lag) = learner.rollout(progress.version)?;
         progress.policy_lag = lag;
-        let stats = update(&learner.policy, &mut adam, &rollout, &config.ppo, progress.steps, &mut learner.rng, dev)?;
+        let stats = update(
+            &learner.policy,
+            &mut adam,
+            &rollout,
+            &config.ppo,
+            progress.steps,
+            &mut learner.rng,
+            dev,
+            Decoding::for_device(dev),
+        )?;
         progress.steps += samples;
         progress.updates += 1;
         progress.version += 1;

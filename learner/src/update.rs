@@ -70,22 +70,10 @@ impl Decoding {
 }
 
 /// Runs PPO's epochs on `rollout` after `steps_done` environment steps,
-/// decoding as [`Decoding::for_device`] picks.
-pub fn update(
-    policy: &Policy,
-    adam: &mut Adam,
-    rollout: &Rollout,
-    config: &PpoConfig,
-    steps_done: u64,
-    rng: &mut SplitMix64,
-    device: Device,
-) -> Result<UpdateStats> {
-    update_decoding(policy, adam, rollout, config, steps_done, rng, device, Decoding::for_device(device))
-}
-
-/// [`update`] with the decoding chosen by the caller.
+/// decoding minibatches as `decoding` says ([`Decoding::for_device`] is the
+/// right choice for `device`).
 #[allow(clippy::too_many_arguments)]
-pub fn update_decoding(
+pub fn update(
     policy: &Policy,
     adam: &mut Adam,
     rollout: &Rollout,
@@ -201,7 +189,7 @@ mod tests {
         policy.set_precision(precision);
         let config = PpoConfig { batch_size: 8, n_epochs: 2, ..PpoConfig::default() };
         let mut adam = Adam::new(1e-3);
-        let stats = update_decoding(&policy, &mut adam, r, &config, 0, &mut SplitMix64(5), Device::Cpu, decoding)?;
+        let stats = update(&policy, &mut adam, r, &config, 0, &mut SplitMix64(5), Device::Cpu, decoding)?;
         Ok((stats, trainable(&policy)))
     }
 

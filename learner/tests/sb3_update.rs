@@ -13,7 +13,7 @@ use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
 use segdoom_learner::adam::Adam;
 use segdoom_learner::buffer::{Carry, Rollout};
 use segdoom_learner::ppo::PpoConfig;
-use segdoom_learner::update::update;
+use segdoom_learner::update::{Decoding, update};
 use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
 use segdoom_proto::v1::Step;
 use tch::{Device, Kind, Tensor};
@@ -134,7 +134,8 @@ fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
     let before: std::collections::HashMap<String, Tensor> =
         policy.var_store().variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect();
     let mut adam = Adam::new(config.learning_rate);
-    let stats = update(&policy, &mut adam, &rollout, &config, 0, &mut SplitMix64(1), Device::Cpu).unwrap();
+    let stats =
+        update(&policy, &mut adam, &rollout, &config, 0, &mut SplitMix64(1), Device::Cpu, Decoding::Inline).unwrap();
     assert_eq!(stats.gradient_steps, config.n_epochs, "one minibatch per epoch");
     let mut worst = 0f64;
     for (k, ours) in policy.var_store().variables() {

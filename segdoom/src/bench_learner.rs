@@ -171,7 +171,16 @@ fn throughput(
     let timed = |precision: Precision| -> anyhow::Result<segdoom_learner::update::UpdateStats> {
         let mut p = Policy::new(spec.clone(), Device::Cpu, 0)?;
         p.set_precision(precision);
-        Ok(segdoom_learner::update::update(&p, &mut Adam::new(1e-3), &r, &config, 0, &mut SplitMix64(1), Device::Cpu)?)
+        Ok(segdoom_learner::update::update(
+            &p,
+            &mut Adam::new(1e-3),
+            &r,
+            &config,
+            0,
+            &mut SplitMix64(1),
+            Device::Cpu,
+            segdoom_learner::update::Decoding::for_device(Device::Cpu),
+        )?)
     };
 
     // SB3 gets the same samples as [n_steps, 1 env, ...] float32, as its buffer holds them.
