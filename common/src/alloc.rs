@@ -13,14 +13,24 @@
 //! float32 step took 62-69 ms without these settings and 55-58 ms with
 //! them; a bfloat16 step 40-41 ms and 32-36 ms.
 
+//!
+//! The price: up to [`LARGE`] of freed memory at the top of each heap stays
+//! with the process instead of going back to the kernel, which suits
+//! services that allocate the same tensors every step.
+
 /// The mmap and trim thresholds set by [`keep_large_allocations`]: larger
 /// than any tensor segdoom allocates, small enough to fit glibc's `int`.
 pub const LARGE: usize = 1 << 30;
 
-/// Makes glibc keep allocations up to [`LARGE`] on the heap, for the whole
-/// process. Returns whether the allocator took the setting (always `false`
+/// glibc up to 2.34 refuses an mmap threshold above half its 64 MiB arena
+/// heap; this is the most it takes there.
+pub const OLD_GLIBC_MAX: usize = 32 << 20;
+
+/// Makes glibc keep allocations up to [`LARGE`] (or, where glibc refuses
+/// that, [`OLD_GLIBC_MAX`]) on the heap, for the whole process. Returns the
+/// mmap threshold the allocator took, `None` where it took none (always
 /// off glibc, where there is nothing to set).
-pub fn keep_large_allocations() -> bool {
+pub fn keep_large_allocations() -> Option<usize> {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         // glibc's mallopt parameters (malloc.h).
@@ -29,15 +39,15 @@ pub fn keep_large_allocations() -> bool {
         unsafe extern "C" {
             fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
         }
-        let value = LARGE as std::ffi::c_int;
         // SAFETY: mallopt only changes allocator tunables; glibc serialises it
         // against concurrent allocation with the arena locks.
-        let (mmap, trim) = unsafe { (mallopt(M_MMAP_THRESHOLD, value), mallopt(M_TRIM_THRESHOLD, value)) };
-        mmap == 1 && trim == 1
+        let set = |param, value: usize| unsafe { mallopt(param, value as std::ffi::c_int) == 1 };
+        let taken = [LARGE, OLD_GLIBC_MAX].into_iter().find(|&v| set(M_MMAP_THRESHOLD, v))?;
+        set(M_TRIM_THRESHOLD, LARGE).then_some(taken)
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {
-        false
+        None
     }
 }
 
@@ -81,8 +91,13 @@ mod tests {
         // SAFETY: as above.
         let before = unsafe { mallinfo2() }.hblkhd;
         assert!(mapped_while_allocated() >= before + (40 << 20), "glibc's default maps a 40 MiB buffer on its own");
-        assert!(keep_large_allocations(), "glibc refused the thresholds");
-        let mapped = mapped_while_allocated();
-        assert!(mapped < before + (40 << 20), "still mapped: {mapped} bytes against {before} before");
+        let taken = keep_large_allocations().expect("glibc refused the thresholds");
+        if taken > 40 << 20 {
+            let mapped = mapped_while_allocated();
+            assert!(mapped < before + (40 << 20), "still mapped: {mapped} bytes against {before} before");
+        } else {
+            // glibc <= 2.34: 32 MiB is the most it takes, below the probe.
+            assert_eq!(taken, OLD_GLIBC_MAX);
+        }
     }
 }

@@ -24,7 +24,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let representation = if args.iter().any(|a| a == "rgb-ss") { Representation::RgbSs } else { Representation::Ss };
     let iters: usize = flag("--iters").map(|v| v.parse()).transpose()?.unwrap_or(20).max(1);
     if !args.iter().any(|a| a == "--default-malloc") {
-        segdoom_common::alloc::keep_large_allocations();
+        let _ = segdoom_common::alloc::keep_large_allocations();
     }
     let spec = NetworkSpec::thesis(representation, 1);
     let (c, h, w) = (i64::from(spec.channels()), i64::from(spec.height), i64::from(spec.width));

@@ -38,7 +38,9 @@ impl Adam {
         self.step
     }
 
-    /// One update of every parameter that has a gradient (`p.grad()`).
+    /// One update of every parameter that has a gradient (`p.grad()`). A
+    /// bf16 policy's copied weights get their gradients on the copies, not
+    /// in `.grad`: train it with [`Adam::step_with`] as `ppo::step` does.
     pub fn step(&mut self, params: &[(String, Tensor)]) {
         let grads: Vec<Tensor> = params.iter().map(|(_, p)| p.grad()).collect();
         self.step_with(params, &grads, 1.0, &[]);
@@ -47,8 +49,8 @@ impl Adam {
     /// One update of each of `params` from its gradient in `grads` (the same
     /// order; undefined ones are skipped), multiplied by `scale` first: the
     /// coefficient of [`grad_norm_scale`], applied here rather than in a
-    /// pass of its own, with the same float32 product `clip_grad_norm_`
-    /// leaves. A gradient may be bfloat16 (the gradient of a bf16 copy:
+    /// pass of its own (the same product of the gradient and the factor in
+    /// float32 as scaling the gradient in place first). A gradient may be bfloat16 (the gradient of a bf16 copy:
     /// `Policy::low_precision_copies`); each parameter named in `copies` gets
     /// its copy rewritten from the updated value.
     pub fn step_with(

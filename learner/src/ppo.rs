@@ -176,7 +176,9 @@ pub fn trainable(policy: &Policy) -> Vec<(String, Tensor)> {
 ///
 /// The gradients come back from autograd as fresh tensors instead of
 /// accumulating into each parameter's `.grad` (torch's `autograd.grad`):
-/// no zeroing pass and no add into the zeros, the same values.
+/// no zeroing pass and no add into the zeros, the same values for every
+/// parameter the loss reaches (one it does not reach is skipped, as torch's
+/// `zero_grad(set_to_none=True)` leaves it; the PPO loss reaches them all).
 pub fn step(
     policy: &Policy,
     adam: &mut Adam,

@@ -90,7 +90,8 @@ pub fn update(
     let n = rollout.len();
     let batch = (config.batch_size as usize).clamp(1, n.max(1));
     // Every epoch's order is drawn up front, so the generator advances the
-    // same way whatever the decoding thread's timing.
+    // same way whatever the decoding thread's timing (also when target_kl
+    // ends the update early: deterministic, if not what a lazy draw gives).
     let orders: Vec<Vec<usize>> = (0..config.n_epochs).map(|_| permutation(n, rng)).collect();
     let batches: Vec<&[usize]> = orders.iter().flat_map(|o| o.chunks(batch)).collect();
     let kind = policy.input_kind();
@@ -105,9 +106,9 @@ pub fn update(
         let mut decoded: Box<dyn Iterator<Item = _>> = match decoding {
             Decoding::Inline => Box::new(batches.into_iter().map(decode)),
             Decoding::Ahead => {
-                // One decoded minibatch queued while the next decodes: two
-                // batches of memory at most. The decoder stops when the
-                // steps stop listening.
+                // One decoded minibatch queued while the next decodes: three
+                // batches live at most (stepping, queued, waiting to queue).
+                // The decoder stops when the steps stop listening.
                 let (tx, rx) = std::sync::mpsc::sync_channel(1);
                 s.spawn(move || batches.into_iter().map(decode).try_for_each(|d| tx.send(d)));
                 Box::new(rx.into_iter())

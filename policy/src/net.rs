@@ -293,12 +293,21 @@ impl Policy {
 
     /// Sets the arithmetic of the convolutional extractor (not saved with
     /// the weights: a compute choice, like the device); `Auto` resolves for
-    /// this network's device.
+    /// this network's device. bf16 takes bfloat16 copies of the weights as
+    /// they are now ([`Policy::low_precision_copies`]).
     pub fn set_precision(&mut self, precision: Precision) {
         self.precision = precision.resolve(self.device());
         self.low = match (self.precision, &self.cnn) {
-            (Precision::Bf16, Some(_)) => {
-                tch::no_grad(|| matmul_weights(&self.vs).into_iter().map(|(n, w)| (n, low_copy(&w))).collect())
+            (Precision::Bf16, Some(cnn)) => {
+                let weights = matmul_weights(&self.vs);
+                // Cnn::forward_t takes them by position, a weight and a bias per
+                // layer: an extractor without them stays float32 (and
+                // `precision()` says so).
+                if weights.len() != 2 * (cnn.convs.len() + 1) {
+                    self.precision = Precision::F32;
+                    return;
+                }
+                tch::no_grad(|| weights.into_iter().map(|(n, w)| (n, low_copy(&w))).collect())
             }
             _ => Vec::new(),
         };
@@ -357,12 +366,14 @@ impl Policy {
         &self.spec
     }
 
-    /// The variables (for optimisers and weight transfer).
+    /// The variables (for optimisers and weight transfer). With bf16, a
+    /// change to the weights made through them reaches the forward pass only
+    /// after [`Policy::refresh_low_precision`].
     pub fn var_store(&self) -> &nn::VarStore {
         &self.vs
     }
 
-    /// Mutable variables.
+    /// Mutable variables (see [`Policy::var_store`] on bf16 copies).
     pub fn var_store_mut(&mut self) -> &mut nn::VarStore {
         &mut self.vs
     }

@@ -176,7 +176,7 @@ pub fn decode_batch_at<F: AsRef<[EncodedFrame]> + Sync>(
 ///
 /// On the CPU with [`MaskDecode::Host`] every observation decodes straight
 /// into the batch tensor, channels first and scaled, in one pass over the
-/// pixels split over libtorch's threads: going through a uint8 tensor,
+/// pixels split over as many threads as libtorch uses: going through a uint8 tensor,
 /// torch's permute and `cat`, and a float conversion made RGB+SS decoding
 /// ~8 % of a PPO update. Elsewhere the bytes (or, for masks on the device,
 /// their spans) cross to `device` as uint8 and convert there, which moves
@@ -190,6 +190,9 @@ pub fn decode_batch_as<F: AsRef<[EncodedFrame]> + Sync>(
 ) -> Result<Tensor> {
     if !matches!(kind, Kind::Float | Kind::BFloat16) {
         return Err(Error::Obs(format!("observations decode to Float or BFloat16, not {kind:?}")));
+    }
+    if spec.representation == Representation::Vector {
+        return Err(Error::Obs("vector policies take no frames".into()));
     }
     if device == Device::Cpu && at == MaskDecode::Host {
         return decode_on_host(spec, batch, kind);
@@ -270,7 +273,8 @@ fn decode_on_host<F: AsRef<[EncodedFrame]> + Sync>(spec: &NetworkSpec, batch: &[
 }
 
 /// Decodes `batch` into consecutive observations of `out`, over up to
-/// libtorch's thread count of threads.
+/// libtorch's thread count of scoped threads (every one joined before the
+/// first error is returned).
 fn fill_observations<F: AsRef<[EncodedFrame]> + Sync, T: Copy + Send + Sync>(
     spec: &NetworkSpec,
     batch: &[F],

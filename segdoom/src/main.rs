@@ -128,8 +128,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     segdoom_common::telemetry::init(cli.verbose);
     // Before any tensor: every role runs libtorch in this process.
-    if !segdoom_common::alloc::keep_large_allocations() {
-        tracing::debug!("the allocator kept its mmap threshold; large tensors page-fault on every step");
+    match segdoom_common::alloc::keep_large_allocations() {
+        Some(segdoom_common::alloc::LARGE) => {}
+        Some(t) => {
+            tracing::info!(mmap_threshold = t, "glibc took a lower mmap threshold; larger tensors page-fault anew")
+        }
+        None => tracing::info!("the allocator kept its mmap threshold; large tensors page-fault on every step"),
     }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
