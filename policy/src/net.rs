@@ -358,7 +358,8 @@ impl Policy {
     /// ([`crate::obs::decode_batch_as`]): bfloat16 for a bf16 extractor, which
     /// then skips casting it, float32 otherwise.
     pub fn input_kind(&self) -> Kind {
-        if self.precision == Precision::Bf16 && self.cnn.is_some() { Kind::BFloat16 } else { Kind::Float }
+        // The copies exist exactly when the extractor runs in bf16.
+        if self.low.is_empty() { Kind::Float } else { Kind::BFloat16 }
     }
 
     /// The spec this network was built from.

@@ -60,7 +60,8 @@ struct Row {
     wire_bytes_per_step: Option<f64>,
 }
 
-fn median(v: &[f64]) -> f64 {
+/// The median of `v` (the upper middle one for an even count; 0 when empty).
+pub(crate) fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     if s.is_empty() { 0.0 } else { s[s.len() / 2] }

@@ -11,6 +11,8 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 
+use crate::bench_cmd::median;
+
 use segdoom_actor::acting::PolicyKind;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
 use segdoom_actor::service::ActorConfig;
@@ -75,15 +77,6 @@ struct ThroughputRow {
     /// CPU decoding runs in line with the steps).
     decode_fraction: f64,
     bf16_decode_fraction: f64,
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
-    }
 }
 
 fn range(v: &[f64]) -> (f64, f64) {
@@ -248,13 +241,13 @@ fn throughput(
         rounds: ours.len(),
         ratio_range: range(&ratios),
         bf16_ratio_range: range(&low_ratios),
-        ratio: median(ratios),
-        bf16_ratio: median(low_ratios),
-        segdoom_samples_per_second: median(ours),
-        segdoom_bf16_samples_per_second: median(low),
-        sb3_samples_per_second: median(sb3),
-        decode_fraction: median(wait),
-        bf16_decode_fraction: median(low_wait),
+        ratio: median(&ratios),
+        bf16_ratio: median(&low_ratios),
+        segdoom_samples_per_second: median(&ours),
+        segdoom_bf16_samples_per_second: median(&low),
+        sb3_samples_per_second: median(&sb3),
+        decode_fraction: median(&wait),
+        bf16_decode_fraction: median(&low_wait),
     })
 }
 
