@@ -3,6 +3,7 @@
 //!
 //! # Layout
 //! - [`alloc`]: keeping libtorch's large temporaries on the heap.
+//! - [`batches`]: minibatches that batch norm can train on.
 //! - [`bus`]: [`bus::BusArgs`], the `--mode/--connect/--listen/--zenoh-config`
 //!   flags flattened into every service, and opening a zenoh session from them.
 //! - [`keys`]: every key expression segdoom uses, built here and nowhere else,
@@ -16,6 +17,7 @@
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod alloc;
+pub mod batches;
 pub mod bus;
 pub mod classes;
 pub mod config;

@@ -10,6 +10,7 @@
 
 use std::time::Instant;
 
+use segdoom_common::batches::minibatches;
 use segdoom_policy::{Policy, SplitMix64};
 use tch::Device;
 
@@ -93,7 +94,10 @@ pub fn update(
     // same way whatever the decoding thread's timing (also when target_kl
     // ends the update early: deterministic, if not what a lazy draw gives).
     let orders: Vec<Vec<usize>> = (0..config.n_epochs).map(|_| permutation(n, rng)).collect();
-    let batches: Vec<&[usize]> = orders.iter().flat_map(|o| o.chunks(batch)).collect();
+    // A lone last sample would poison the extractor's batch norm (SB3's
+    // Python module raises on it instead); it is left out of that epoch.
+    let batch_norm = policy.has_batch_norm();
+    let batches: Vec<&[usize]> = orders.iter().flat_map(|o| minibatches(o, batch, batch_norm)).collect();
     let kind = policy.input_kind();
     let mut sum = StepStats::default();
     let mut count = 0u32;
@@ -219,6 +223,23 @@ mod tests {
         let differ = w_low.iter().zip(&w_inline).any(|((_, a), (_, b))| !a.equal(b));
         assert!(differ, "bf16 must not be the float32 path");
         assert!((low.mean.value_loss - inline.mean.value_loss).abs() < 0.05 * inline.mean.value_loss.abs().max(1e-3));
+    }
+
+    /// 40 samples at batch 13: the 40th alone would turn the extractor's
+    /// running variances into NaN, so each epoch takes 3 steps, not 4.
+    #[test]
+    fn a_lone_last_sample_is_no_minibatch_of_its_own() {
+        let r = rollout();
+        let policy = Policy::new(r.spec().unwrap().clone(), Device::Cpu, 3).unwrap();
+        assert!(policy.has_batch_norm());
+        let config = PpoConfig { batch_size: 13, n_epochs: 2, ..PpoConfig::default() };
+        let mut adam = Adam::new(1e-3);
+        let stats =
+            update(&policy, &mut adam, &r, &config, 0, &mut SplitMix64(5), Device::Cpu, Decoding::Inline).unwrap();
+        assert_eq!(stats.gradient_steps, 6);
+        for (name, t) in policy.var_store().variables() {
+            assert!(bool::try_from(t.isfinite().all()).unwrap(), "{name} is not finite");
+        }
     }
 
     #[test]

@@ -379,6 +379,12 @@ impl Policy {
         &mut self.vs
     }
 
+    /// Whether the network has batch norm (the convolutional extractor
+    /// does), which cannot train on a minibatch of one sample.
+    pub fn has_batch_norm(&self) -> bool {
+        self.cnn.is_some()
+    }
+
     /// The device the variables live on.
     pub fn device(&self) -> Device {
         self.vs.device()

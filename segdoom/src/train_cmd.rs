@@ -77,6 +77,12 @@ impl Validate for TrainConfig {
                 return Err(ConfigValue { field, message: "must be at least 1".into() });
             }
         }
+        if p.batch_size < 2 && !matches!(self.actor.env, segdoom_actor::env::EnvConfig::Gym(_)) {
+            return Err(ConfigValue {
+                field: "learner.ppo.batch_size",
+                message: "1: the image policies' batch norm needs at least 2 samples per minibatch (thesis: 32)".into(),
+            });
+        }
         let rollout = u64::from(p.n_steps) * u64::from(self.actor.envs) * u64::from(self.actors);
         if u64::from(p.batch_size) > rollout {
             return Err(ConfigValue {

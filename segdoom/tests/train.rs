@@ -109,6 +109,7 @@ fn resume_continues_and_bad_configs_stop_at_start() {
     let wad = maps.join("bots_deathmatch_map1.wad");
     for (body, names) in [
         ("[learner.ppo]\nn_steps = 8\nbatch_size = 64", "batch_size"),
+        ("[learner.ppo]\nbatch_size = 1", "batch norm needs at least 2"),
         ("actorz = 2", "actorz"),
         ("[actor.env]\nkind = \"doom\"\nrepresentation = \"ss_stack\"\nstack = 0", "stack"),
         ("[actor.env]\nkind = \"doom\"\n[actor.env.game]\nwad = \"/nonexistent/map.wad\"", "/nonexistent/map.wad"),

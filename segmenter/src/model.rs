@@ -563,7 +563,21 @@ impl Segmenter {
         };
         let s = Self::new(spec, device);
         segdoom_policy::weights::load_var_store(&s.vs, bytes, &["aux_classifier."]).map_err(werr)?;
+        if let Some(name) = s.non_finite() {
+            return Err(Error::Weights(format!(
+                "{name} holds NaN or infinite values (the weights of a diverged training run?)"
+            )));
+        }
         Ok(s)
+    }
+
+    /// The first variable (weight or batch-norm statistic, by name) holding
+    /// a NaN or infinite value: with one, every prediction is class 0.
+    pub fn non_finite(&self) -> Option<String> {
+        let mut vars: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let finite = |t: &Tensor| tch::no_grad(|| bool::try_from(t.isfinite().all()).unwrap_or(false));
+        vars.into_iter().find(|(_, t)| !finite(t)).map(|(name, _)| name)
     }
 
     /// The weights with the spec in the metadata (loadable by PyTorch into

@@ -17,6 +17,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Reduction, Tensor};
 
+use segdoom_common::batches::minibatches;
 use segdoom_common::classes::{CLASS_NAMES, Confusion};
 use segdoom_common::shutdown::Shutdown;
 use segdoom_learner::adam::Adam;
@@ -72,8 +73,8 @@ impl TrainOptions {
         if self.epochs == 0 {
             return bad("epochs = 0: train for at least one epoch (thesis: 20)".into());
         }
-        if self.batch == 0 {
-            return bad("batch = 0: use at least 1 frame per step (thesis: 32)".into());
+        if self.batch < 2 {
+            return bad(format!("batch = {}: batch norm needs at least 2 frames per step (thesis: 32)", self.batch));
         }
         if !(self.lr > 0.0 && self.lr_end > 0.0) {
             return bad(format!("learning rates must be positive (lr {}, lr_end {})", self.lr, self.lr_end));
@@ -203,10 +204,13 @@ pub fn train(
         (model, Adam::with_eps(options.lr, 1e-8), state, options.clone())
     };
     let (train_idx, val_idx) = data.split(opts.val_fraction, opts.seed);
-    if train_idx.is_empty() {
-        return Err(Error::Data("no training frames after the split".into()));
+    if train_idx.len() < 2 {
+        return Err(Error::Data(format!(
+            "{} training frames after the split: batch norm needs at least 2 (record more, or lower --val-fraction)",
+            train_idx.len()
+        )));
     }
-    let per_epoch = train_idx.len().div_ceil(opts.batch) as u64;
+    let per_epoch = minibatches(&train_idx, opts.batch, true).count() as u64;
     let total = per_epoch * opts.epochs as u64;
     tracing::info!(
         train = train_idx.len(),
@@ -228,7 +232,7 @@ pub fn train(
         let mut order = train_idx.clone();
         shuffle(&mut order, opts.seed.wrapping_add(1 + state.epoch as u64));
         let (mut loss_sum, mut loss_n) = (0.0, 0usize);
-        for chunk in order.chunks(opts.batch).skip(state.batch_in_epoch) {
+        for chunk in minibatches(&order, opts.batch, true).skip(state.batch_in_epoch) {
             if shutdown.is_triggered() || deadline.is_some_and(|d| Instant::now() >= d) {
                 stopped_early = true;
                 break 'epochs;
@@ -251,6 +255,15 @@ pub fn train(
                 lr: adam.lr,
                 val_miou: None,
             });
+        }
+        // Before anything is saved: the last checkpoint stays the last good one.
+        if let Some(name) = model.non_finite() {
+            return Err(Error::Data(format!(
+                "training diverged in epoch {}: {name} holds NaN or infinite values; the checkpoint in {} is \
+                 from before it (lower --lr and train again)",
+                state.epoch + 1,
+                ckpt.display()
+            )));
         }
         state.epoch += 1;
         state.batch_in_epoch = 0;
@@ -383,6 +396,64 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::Sample;
+    use crate::model::Backbone;
+    use segdoom_codec::{ImageCodec, MaskCodec, MaskShape, encode_image, encode_mask};
+
+    /// `n` 36x32 frames (rows 0-29 above the status bar) with striped masks.
+    fn dataset(n: u32) -> Dataset {
+        let (h, w) = (36u32, 32u32);
+        let samples = (0..n)
+            .map(|i| {
+                let mask: Vec<u8> = (0..h * w).map(|p| ((p % w + i) / 4 % 3) as u8).collect();
+                let rgb: Vec<u8> =
+                    mask.iter().flat_map(|&c| [c * 80, 200 - c * 60, (c * 37 + i as u8) % 255]).collect();
+                Sample {
+                    rgb: encode_image(ImageCodec::Lz4, &rgb, h, w, 3).unwrap(),
+                    ss: encode_mask(MaskCodec::DEFAULT, &mask, MaskShape::new(h, w), 13).unwrap(),
+                    episode: ("a".into(), 0, 0),
+                    step: i,
+                }
+            })
+            .collect();
+        Dataset::from_samples(samples).unwrap()
+    }
+
+    /// 33 training frames at batch 32: the lone 33rd frame is not a step of
+    /// its own. One frame through the image-pooling branch's batch norm
+    /// turns its running variance into NaN (shown first, on a model of the
+    /// same spec), which the check at the end of each epoch refuses, and a
+    /// model file holding it is refused too.
+    #[test]
+    fn a_lone_last_frame_is_no_step_and_non_finite_weights_are_refused() {
+        let data = dataset(33);
+        let spec = ModelSpec { head_channels: 16, ..ModelSpec::new(Backbone::Small) };
+        let poisoned = Segmenter::new(spec.clone(), Device::Cpu);
+        let (rgb, _) = data.batch(&[0]).unwrap();
+        let _ = poisoned.forward_t(&poisoned.preprocess(&rgb), true);
+        let name = poisoned.non_finite().expect("one frame in train mode poisons a running variance");
+        assert!(name.ends_with("running_var"), "{name}");
+        let bytes = poisoned.to_safetensors().unwrap();
+        let refused = Segmenter::from_bytes(&bytes, None, Device::Cpu).unwrap_err().to_string();
+        assert!(refused.contains(&name) && refused.contains("NaN"), "{refused}");
+
+        let dir = tempfile::tempdir().unwrap();
+        let options = TrainOptions { spec, epochs: 2, val_fraction: 0.0, lr: 1e-3, ..TrainOptions::default() };
+        let (_trigger, shutdown) = Shutdown::new();
+        let mut progress = Vec::new();
+        let report =
+            train(&data, dir.path(), &options, false, Device::Cpu, &shutdown, &mut |p| progress.push(p.clone()))
+                .unwrap();
+        assert_eq!((report.steps, report.epochs), (2, 2), "one step of 32 frames per epoch");
+        assert!(progress.iter().all(|p| p.total_steps == 2));
+        let model = Segmenter::load(&dir.path().join("model.safetensors"), None, Device::Cpu).unwrap();
+        assert_eq!(model.non_finite(), None);
+
+        // Fewer than 2 frames, or a batch of 1, cannot train batch norm at all.
+        let tiny = train(&dataset(1), &dir.path().join("b"), &options, false, Device::Cpu, &shutdown, &mut |_| {});
+        assert!(tiny.unwrap_err().to_string().contains("at least 2"));
+        assert!(TrainOptions { batch: 1, ..options }.validate().unwrap_err().to_string().contains("batch norm"));
+    }
 
     #[test]
     fn learning_rate_decays_exponentially_to_lr_end() {
