@@ -503,7 +503,7 @@ impl GymRunner {
                 };
                 let mut input = vec![0u8; rgb.len()];
                 assemble(Representation::Rgb, &rgb, &FrameStack::new(1), &mut input)?;
-                let frames = vec![encode_image(ImageCodec::Lz4, &rgb, height, width, 3)?];
+                let frames = vec![encode_image(ImageCodec::Lz4Planar, &rgb, height, width, 3)?];
                 EnvObs { input, frames, ..EnvObs::default() }
             }
         })

@@ -114,8 +114,10 @@ fn representation_has_rgb(r: Representation) -> bool {
     matches!(r, Representation::Rgb | Representation::RgbSs)
 }
 
-/// The frames a step carries on the wire: RGB as lz4, the newest mask as
-/// segv1 (SS(k) stacks are rebuilt by the learner, never sent k times).
+/// The frames a step carries on the wire: RGB as lz4-planar (the learner
+/// reads channel planes, which also decompress faster than interleaved
+/// pixels), the newest mask as segv1 (SS(k) stacks are rebuilt by the
+/// learner, never sent k times).
 pub fn wire_frames(
     representation: Representation,
     rgb: &[u8],
@@ -125,7 +127,7 @@ pub fn wire_frames(
 ) -> Result<Vec<EncodedFrame>> {
     let mut frames = Vec::with_capacity(2);
     if representation_has_rgb(representation) {
-        frames.push(encode_image(ImageCodec::Lz4, rgb, shape.height, shape.width, 3)?);
+        frames.push(encode_image(ImageCodec::Lz4Planar, rgb, shape.height, shape.width, 3)?);
     }
     if representation != Representation::Rgb && representation != Representation::Vector {
         frames.push(encode_mask(MaskCodec::DEFAULT, mask, shape, num_classes)?);

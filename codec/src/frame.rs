@@ -22,6 +22,7 @@ impl FrameKind {
             Self::Mask(MaskCodec::Rle4) => Codec::Rle4,
             Self::Mask(MaskCodec::Segv1) => Codec::Segv1,
             Self::Image(ImageCodec::Lz4) => Codec::Lz4,
+            Self::Image(ImageCodec::Lz4Planar) => Codec::Lz4Planar,
         }
     }
 
@@ -37,6 +38,7 @@ impl FrameKind {
             (Codec::Segv1, true) => Self::Mask(MaskCodec::Segv1),
             (Codec::Raw, false) => Self::Image(ImageCodec::Raw),
             (Codec::Lz4, false) => Self::Image(ImageCodec::Lz4),
+            (Codec::Lz4Planar, false) => Self::Image(ImageCodec::Lz4Planar),
             (c, m) => {
                 return Err(CodecError::UnsupportedCodec(format!(
                     "{} for a {} frame",
@@ -87,6 +89,19 @@ pub fn decode_frame(frame: &EncodedFrame, out: &mut [u8]) -> Result<FrameKind> {
             c.decode(&frame.data, MaskShape::new(frame.height, frame.width), frame.num_classes, out)?
         }
         FrameKind::Image(c) => c.decode(&frame.data, frame.height, frame.width, frame.channels, out)?,
+    }
+    Ok(kind)
+}
+
+/// [`decode_frame`] into channel planes (C x H x W: a mask's one plane is
+/// its pixels), through `scratch` where the codec stores pixels interleaved
+/// ([`ImageCodec::decode_planes`]).
+pub fn decode_frame_planes(frame: &EncodedFrame, out: &mut [u8], scratch: &mut Vec<u8>) -> Result<FrameKind> {
+    let kind = FrameKind::of(frame)?;
+    checked_frame_bytes(frame.height, frame.width, frame.channels)?;
+    match kind {
+        FrameKind::Mask(_) => return decode_frame(frame, out),
+        FrameKind::Image(c) => c.decode_planes(&frame.data, frame.height, frame.width, frame.channels, out, scratch)?,
     }
     Ok(kind)
 }

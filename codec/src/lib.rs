@@ -11,12 +11,15 @@
 //! | [`MaskCodec::Rle4`] | thesis RLE-EX: values packed 4 bits | 1.11 % |
 //! | [`MaskCodec::Segv1`] | ours: runs that differ from the row above | see `segdoom codec bench` |
 //!
-//! RGB frames go [`ImageCodec::Raw`] or [`ImageCodec::Lz4`].
+//! RGB frames go [`ImageCodec::Raw`], [`ImageCodec::Lz4`] or
+//! [`ImageCodec::Lz4Planar`] (channel planes, what rollouts carry).
 //!
 //! Every decoder validates its input against the declared shape and class
 //! count and returns a [`CodecError`]; none panics on bad bytes, and none
-//! allocates: they write into a caller-provided buffer of exactly the frame's
-//! size, so a hostile header cannot make us allocate more than that.
+//! allocates more than the frame: they write into a caller-provided buffer
+//! of exactly the frame's size (reading `lz4-planar` interleaved, or the
+//! interleaved codecs as planes, takes one more buffer of that size), so a
+//! hostile header cannot make us allocate more than that.
 //!
 //! # Layout
 //! - [`rle`]: the thesis layouts (`rle`, `rle4`) and the run extraction that
@@ -34,7 +37,7 @@ pub mod rle;
 pub mod segv1;
 mod varint;
 
-pub use frame::{COPY_ABOVE, FrameKind, append_spans, decode_frame, encode_image, encode_mask};
+pub use frame::{COPY_ABOVE, FrameKind, append_spans, decode_frame, decode_frame_planes, encode_image, encode_mask};
 pub use image::ImageCodec;
 
 /// Largest frame a decoder accepts, in bytes (64 MiB: a 4096x4096 RGB image is

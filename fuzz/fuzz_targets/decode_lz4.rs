@@ -1,5 +1,6 @@
-//! The LZ4 RGB decoder on arbitrary bytes: errors, never panics, never writes
-//! past the declared frame.
+//! The LZ4 RGB decoders (interleaved `lz4` and `lz4-planar`, each read as
+//! pixels and as planes) on arbitrary bytes: errors, never panics, never
+//! writes past the declared frame, and both reads of one input agree.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -10,6 +11,18 @@ fuzz_target!(|input: &[u8]| {
         return;
     }
     let (h, w) = (u32::from(input[0] % 64) + 1, u32::from(input[1] % 64) + 1);
-    let mut out = vec![0u8; (h * w * 3) as usize];
-    let _ = ImageCodec::Lz4.decode(&input[2..], h, w, 3, &mut out);
+    let plane = (h * w) as usize;
+    let (mut pixels, mut planes, mut scratch) = (vec![0u8; plane * 3], vec![0u8; plane * 3], Vec::new());
+    for codec in [ImageCodec::Lz4, ImageCodec::Lz4Planar] {
+        let as_pixels = codec.decode(&input[2..], h, w, 3, &mut pixels).is_ok();
+        let as_planes = codec.decode_planes(&input[2..], h, w, 3, &mut planes, &mut scratch).is_ok();
+        assert_eq!(as_pixels, as_planes, "{codec:?}");
+        if as_pixels {
+            for i in 0..plane {
+                for c in 0..3 {
+                    assert_eq!(planes[c * plane + i], pixels[i * 3 + c]);
+                }
+            }
+        }
+    }
 });

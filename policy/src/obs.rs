@@ -6,7 +6,7 @@
 //! batch into floats the way the thesis fed them: RGB / 255, and class ids as
 //! `id * 20 / 255` (the thesis scaled ids by 20 to spread them over 0..255).
 
-use segdoom_codec::{COPY_ABOVE, FrameKind, append_spans, decode_frame};
+use segdoom_codec::{COPY_ABOVE, FrameKind, append_spans, decode_frame, decode_frame_planes};
 use segdoom_proto::v1::EncodedFrame;
 use tch::{Device, Kind, Tensor};
 
@@ -73,7 +73,7 @@ fn check_frames(spec: &NetworkSpec, frames: &[EncodedFrame]) -> Result<()> {
 }
 
 /// Decodes one observation into `out` (`C * H * W` bytes, channels first).
-/// `scratch` is reused between calls for the RGB transpose.
+/// `scratch` is reused between calls for the frames' planes.
 pub fn decode_observation(
     spec: &NetworkSpec,
     frames: &[EncodedFrame],
@@ -81,17 +81,19 @@ pub fn decode_observation(
     scratch: &mut Vec<u8>,
 ) -> Result<()> {
     let identity: [u8; 256] = std::array::from_fn(|b| b as u8);
-    decode_observation_with(spec, frames, out, scratch, &vec![identity; ss_channels(spec).len()])
+    decode_observation_with(spec, frames, out, (scratch, &mut Vec::new()), &vec![identity; ss_channels(spec).len()])
 }
 
 /// [`decode_observation`] through a per-channel table from byte to output
-/// element (`tables[c][byte]`), so decoding, the RGB transpose and the
-/// input scaling are one pass over the pixels.
+/// element (`tables[c][byte]`), so the input scaling costs no pass of its
+/// own. Each frame decodes to its planes in `planes` (interleaved RGB codecs
+/// through `interleaved`; `lz4-planar`, what actors send, decodes to planes
+/// directly, in ~0.6x the time of interleaved LZ4 and without a transpose).
 fn decode_observation_with<T: Copy>(
     spec: &NetworkSpec,
     frames: &[EncodedFrame],
     out: &mut [T],
-    scratch: &mut Vec<u8>,
+    (planes, interleaved): (&mut Vec<u8>, &mut Vec<u8>),
     tables: &[[T; 256]],
 ) -> Result<()> {
     let plane = (spec.height * spec.width) as usize;
@@ -106,22 +108,13 @@ fn decode_observation_with<T: Copy>(
     let mut channel = 0;
     for f in frames {
         let channels = f.channels as usize;
-        scratch.resize(plane * channels, 0);
-        decode_frame(f, scratch).map_err(|e| Error::Obs(e.to_string()))?;
-        if channels == 1 {
-            let t = &tables[channel];
-            for (o, &b) in out[channel * plane..(channel + 1) * plane].iter_mut().zip(scratch.iter()) {
+        planes.resize(plane * channels, 0);
+        decode_frame_planes(f, planes, interleaved).map_err(|e| Error::Obs(e.to_string()))?;
+        // check_frames matched the frames' channels to the tables and `out`.
+        let dst = out[channel * plane..(channel + channels) * plane].chunks_exact_mut(plane.max(1));
+        for ((o, src), t) in dst.zip(planes.chunks_exact(plane.max(1))).zip(&tables[channel..]) {
+            for (o, &b) in o.iter_mut().zip(src) {
                 *o = t[usize::from(b)];
-            }
-        } else {
-            // check_frames allows 3-channel images only.
-            let (r, rest) = out[channel * plane..(channel + 3) * plane].split_at_mut(plane);
-            let (g, b) = rest.split_at_mut(plane);
-            let (tr, tg, tb) = (&tables[channel], &tables[channel + 1], &tables[channel + 2]);
-            for (((px, r), g), b) in scratch.chunks_exact(3).zip(r).zip(g).zip(b) {
-                *r = tr[usize::from(px[0])];
-                *g = tg[usize::from(px[1])];
-                *b = tb[usize::from(px[2])];
             }
         }
         channel += channels;
@@ -283,9 +276,9 @@ fn fill_observations<F: AsRef<[EncodedFrame]> + Sync, T: Copy + Send + Sync>(
 ) -> Result<()> {
     let per_obs = out.len() / batch.len().max(1);
     let fill = |batch: &[F], out: &mut [T]| -> Result<()> {
-        let mut scratch = Vec::new();
+        let (mut planes, mut interleaved) = (Vec::new(), Vec::new());
         for (frames, o) in batch.iter().zip(out.chunks_exact_mut(per_obs)) {
-            decode_observation_with(spec, frames.as_ref(), o, &mut scratch, tables)?;
+            decode_observation_with(spec, frames.as_ref(), o, (&mut planes, &mut interleaved), tables)?;
         }
         Ok(())
     };
@@ -434,8 +427,10 @@ mod tests {
             .map(|i| {
                 let rgb: Vec<u8> = (0..h * w * 3).map(|p| (p * 31 + i * 7) as u8).collect();
                 let m: Vec<u8> = (0..h * w).map(|p| ((p / 5 + i) % 13) as u8).collect();
+                // Every RGB codec: planes (what actors send) and interleaved.
+                let codec = ImageCodec::ALL[i as usize % ImageCodec::ALL.len()];
                 vec![
-                    encode_image(ImageCodec::Lz4, &rgb, h, w, 3).unwrap(),
+                    encode_image(codec, &rgb, h, w, 3).unwrap(),
                     encode_mask(MaskCodec::Segv1, &m, MaskShape::new(h, w), 13).unwrap(),
                 ]
             })
@@ -455,6 +450,11 @@ mod tests {
         let mut bad = obs.clone();
         let last = &mut bad[23][1];
         last.data = last.data.slice(..last.data.len() - 1);
+        assert!(decode_batch(&spec, &bad, Device::Cpu).is_err());
+        let mut bad = obs.clone();
+        let planar = &mut bad[20][0];
+        assert_eq!(FrameKind::of(planar).unwrap(), FrameKind::Image(ImageCodec::Lz4Planar));
+        planar.data = planar.data.slice(..planar.data.len() - 1);
         assert!(decode_batch(&spec, &bad, Device::Cpu).is_err());
         assert!(decode_batch_as(&spec, &obs, Device::Cpu, MaskDecode::Host, Kind::Int64).is_err());
     }

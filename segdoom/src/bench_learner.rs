@@ -77,6 +77,11 @@ struct ThroughputRow {
     /// CPU decoding runs in line with the steps).
     decode_fraction: f64,
     bf16_decode_fraction: f64,
+    /// RGB representations: the bf16 update's decoding share (and samples/s)
+    /// on the same samples with RGB stored as interleaved `lz4`, the wire
+    /// codec before `lz4-planar`, measured in the same rounds.
+    bf16_decode_fraction_lz4: Option<f64>,
+    bf16_samples_per_second_lz4: Option<f64>,
 }
 
 fn range(v: &[f64]) -> (f64, f64) {
@@ -147,6 +152,17 @@ fn rollout(spec: &NetworkSpec, streams: &[Vec<Step>], per_env: usize) -> anyhow:
 }
 
 /// Our update (float32 and bf16) and SB3's on the first `samples` samples, `repeat` rounds.
+/// `streams` with every RGB frame re-encoded as interleaved `lz4`.
+fn with_interleaved_rgb(streams: &[Vec<Step>]) -> anyhow::Result<Vec<Vec<Step>>> {
+    let mut out = streams.to_vec();
+    for f in out.iter_mut().flatten().flat_map(|s| s.frames.iter_mut()).filter(|f| f.channels == 3) {
+        let mut pixels = vec![0; (f.height * f.width * 3) as usize];
+        segdoom_codec::decode_frame(f, &mut pixels)?;
+        *f = segdoom_codec::encode_image(segdoom_codec::ImageCodec::Lz4, &pixels, f.height, f.width, 3)?;
+    }
+    Ok(out)
+}
+
 fn throughput(
     name: &'static str,
     spec: &NetworkSpec,
@@ -155,19 +171,21 @@ fn throughput(
 ) -> anyhow::Result<ThroughputRow> {
     let per_env = args.samples.div_ceil(streams.len().max(1));
     let r = rollout(spec, streams, per_env)?;
+    let has_rgb = matches!(spec.representation, Representation::Rgb | Representation::RgbSs);
+    let interleaved = if has_rgb { Some(rollout(spec, &with_interleaved_rgb(streams)?, per_env)?) } else { None };
     let policy = Policy::new(spec.clone(), Device::Cpu, 0)?;
     let dir = tempfile::tempdir()?;
     let weights = dir.path().join("w.safetensors");
     policy.save(&weights)?;
     let n = r.len();
     let config = PpoConfig { batch_size: args.batch, n_epochs: args.epochs, ..PpoConfig::default() };
-    let timed = |precision: Precision| -> anyhow::Result<segdoom_learner::update::UpdateStats> {
+    let timed_on = |r: &Rollout, precision: Precision| -> anyhow::Result<segdoom_learner::update::UpdateStats> {
         let mut p = Policy::new(spec.clone(), Device::Cpu, 0)?;
         p.set_precision(precision);
         Ok(segdoom_learner::update::update(
             &p,
             &mut Adam::new(1e-3),
-            &r,
+            r,
             &config,
             0,
             &mut SplitMix64(1),
@@ -175,6 +193,7 @@ fn throughput(
             segdoom_learner::update::Decoding::for_device(Device::Cpu),
         )?)
     };
+    let timed = |precision: Precision| timed_on(&r, precision);
 
     // SB3 gets the same samples as [n_steps, 1 env, ...] float32, as its buffer holds them.
     let all: Vec<usize> = (0..n).collect();
@@ -223,6 +242,7 @@ fn throughput(
     let samples = (n * args.epochs as usize) as f64;
     let (mut ours, mut low, mut sb3) = (Vec::new(), Vec::new(), Vec::new());
     let (mut wait, mut low_wait) = (Vec::new(), Vec::new());
+    let (mut lz4_wait, mut lz4_low) = (Vec::new(), Vec::new());
     for round in 0..args.repeat {
         tracing::info!(round = round + 1, of = args.repeat, "segdoom f32, segdoom bf16, SB3");
         let f = timed(Precision::F32)?;
@@ -232,7 +252,13 @@ fn throughput(
         sb3.push(samples / sb3_seconds()?);
         wait.push(f.decode_seconds / f.seconds);
         low_wait.push(b.decode_seconds / b.seconds);
+        if let Some(r) = &interleaved {
+            let b = timed_on(r, Precision::Bf16)?;
+            lz4_low.push(samples / b.seconds);
+            lz4_wait.push(b.decode_seconds / b.seconds);
+        }
     }
+    let some_median = |v: &[f64]| (!v.is_empty()).then(|| median(v));
     let ratios: Vec<f64> = ours.iter().zip(&sb3).map(|(o, s)| o / s).collect();
     let low_ratios: Vec<f64> = low.iter().zip(&sb3).map(|(o, s)| o / s).collect();
     Ok(ThroughputRow {
@@ -248,6 +274,8 @@ fn throughput(
         sb3_samples_per_second: median(&sb3),
         decode_fraction: median(&wait),
         bf16_decode_fraction: median(&low_wait),
+        bf16_decode_fraction_lz4: some_median(&lz4_wait),
+        bf16_samples_per_second_lz4: some_median(&lz4_low),
     })
 }
 
@@ -321,6 +349,19 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
             pct(r.decode_fraction),
             pct(r.bf16_decode_fraction)
         );
+    }
+    for r in &rows {
+        if let (Some(share), Some(rate)) = (r.bf16_decode_fraction_lz4, r.bf16_samples_per_second_lz4) {
+            println!(
+                "{:<8} RGB as lz4-planar (what actors send): bf16 decoding {:.1}%, {:.0}/s; as interleaved lz4 (before): \
+                 {:.1}%, {:.0}/s (same samples and rounds)",
+                r.representation,
+                100.0 * r.bf16_decode_fraction,
+                r.segdoom_bf16_samples_per_second,
+                100.0 * share,
+                rate
+            );
+        }
     }
     println!("SB3 and segdoom train in float32; bf16 is segdoom with precision = \"bf16\" (SB3 has no such mode)");
     println!("decoding: share of each update spent turning stored frames into the minibatch tensor");

@@ -163,9 +163,11 @@ fn time_best(repeat: u32, mut f: impl FnMut()) -> f64 {
 }
 
 /// Total encoded bytes and the best encode and decode seconds of one codec
-/// over `pixels` (frames of `frame_len` bytes each).
+/// over `pixels` (frames of `frame_len` bytes each), which must decode to
+/// `expected` (the pixels, or their channel planes).
 fn measure(
     pixels: &[u8],
+    expected: &[u8],
     frame_len: usize,
     repeat: u32,
     encode: impl Fn(&[u8], &mut Vec<u8>) -> segdoom_codec::Result<()>,
@@ -198,7 +200,7 @@ fn measure(
         }
     });
     let mut out = vec![0u8; frame_len];
-    for (i, (e, f)) in encoded.iter().zip(pixels.chunks_exact(frame_len)).enumerate() {
+    for (i, (e, f)) in encoded.iter().zip(expected.chunks_exact(frame_len)).enumerate() {
         if failed.is_some() || decode(e, &mut out).is_err() || out != f {
             bail!("frame {} did not round-trip", failed.unwrap_or(i));
         }
@@ -210,6 +212,7 @@ fn mask_row(frames: &Frames, codec: MaskCodec, num_classes: u32, repeat: u32) ->
     let shape = frames.shape;
     let (bytes, enc_s, dec_s) = measure(
         &frames.ss,
+        &frames.ss,
         shape.pixels()?,
         repeat,
         |f, out| codec.encode(f, shape, num_classes, out),
@@ -219,17 +222,39 @@ fn mask_row(frames: &Frames, codec: MaskCodec, num_classes: u32, repeat: u32) ->
     Ok(row("mask", codec.name().into(), "segdoom", bytes, enc_s, dec_s, frames))
 }
 
-fn image_row(frames: &Frames, codec: ImageCodec, repeat: u32) -> anyhow::Result<Row> {
+/// An RGB codec's row; with `planes`, decoding to channel planes (what the
+/// learner reads) instead of interleaved pixels.
+fn image_row(frames: &Frames, codec: ImageCodec, repeat: u32, planes: bool) -> anyhow::Result<Row> {
     let (h, w) = (frames.shape.height, frames.shape.width);
+    let scratch = std::cell::RefCell::new(Vec::new());
+    let frame_len = frames.shape.pixels()? * 3;
+    let expected: Vec<u8> = if planes {
+        let plane = frame_len / 3;
+        let mut out = Vec::with_capacity(frames.rgb.len());
+        for f in frames.rgb.chunks_exact(frame_len) {
+            out.extend((0..3).flat_map(|c| (0..plane).map(move |i| f[3 * i + c])));
+        }
+        out
+    } else {
+        frames.rgb.clone()
+    };
     let (bytes, enc_s, dec_s) = measure(
         &frames.rgb,
-        frames.shape.pixels()? * 3,
+        &expected,
+        frame_len,
         repeat,
         |f, out| codec.encode(f, h, w, 3, out),
-        |e, out| codec.decode(e, h, w, 3, out),
+        |e, out| {
+            if planes {
+                codec.decode_planes(e, h, w, 3, out, &mut scratch.borrow_mut())
+            } else {
+                codec.decode(e, h, w, 3, out)
+            }
+        },
     )
     .with_context(|| format!("image codec {}", codec.name()))?;
-    Ok(row("rgb", codec.name().into(), "segdoom", bytes, enc_s, dec_s, frames))
+    let name = if planes { format!("{} (planes)", codec.name()) } else { codec.name().into() };
+    Ok(row("rgb", name, "segdoom", bytes, enc_s, dec_s, frames))
 }
 
 fn row(
@@ -298,16 +323,19 @@ fn anchor_rows(frames: &Frames) -> anyhow::Result<Vec<Row>> {
 pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
     let frames = load_frames(&args.frames, args.num_classes)?;
     let mut rows = Vec::new();
-    let pb = bar((MaskCodec::ALL.len() + ImageCodec::ALL.len() + usize::from(!args.no_anchors)) as u64, "benchmark");
+    let pb =
+        bar((MaskCodec::ALL.len() + 2 * ImageCodec::ALL.len() + usize::from(!args.no_anchors)) as u64, "benchmark");
     for codec in MaskCodec::ALL {
         pb.set_message(codec.name());
         rows.push(mask_row(&frames, codec, args.num_classes, args.repeat)?);
         pb.inc(1);
     }
-    for codec in ImageCodec::ALL {
-        pb.set_message(format!("rgb {}", codec.name()));
-        rows.push(image_row(&frames, codec, args.repeat)?);
-        pb.inc(1);
+    for planes in [false, true] {
+        for codec in ImageCodec::ALL {
+            pb.set_message(format!("rgb {}", codec.name()));
+            rows.push(image_row(&frames, codec, args.repeat, planes)?);
+            pb.inc(1);
+        }
     }
     if !args.no_anchors {
         pb.set_message("anchors");
@@ -340,12 +368,12 @@ fn print_table(frames: &Frames, path: &Path, rows: &[Row]) {
     );
     println!();
     println!(
-        "{:<5} {:<14} {:<18} {:>12} {:>9} {:>14} {:>14}",
+        "{:<5} {:<19} {:<18} {:>12} {:>9} {:>14} {:>14}",
         "kind", "codec", "source", "bytes/frame", "% of RGB", "encode fps", "decode fps"
     );
     for r in rows {
         println!(
-            "{:<5} {:<14} {:<18} {:>12.1} {:>8.3}% {:>14.0} {:>14.0}",
+            "{:<5} {:<19} {:<18} {:>12.1} {:>8.3}% {:>14.0} {:>14.0}",
             r.kind, r.codec, r.source, r.bytes_per_frame, r.percent_of_rgb, r.encode_fps, r.decode_fps
         );
     }

@@ -79,6 +79,11 @@ fn record_then_bench_on_real_map1_frames() {
     }
     assert!(pct("segv1") < pct("rle4") && pct("rle4") < pct("rle"), "{rows:?}");
     assert!((pct("raw") - 100.0 / 3.0).abs() < 1e-9);
+    // Every RGB codec is also read as channel planes, from the same bytes.
+    for c in ["raw", "lz4", "lz4-planar"] {
+        let rgb = rows.iter().find(|r| r["kind"] == "rgb" && r["codec"] == c).unwrap_or_else(|| panic!("rgb {c}"));
+        assert_eq!(find(&format!("{c} (planes)"))["bytes_per_frame"], rgb["bytes_per_frame"], "{c}");
+    }
     for anchor in ["rle", "zstd", "lz4-block"] {
         assert!(rows.iter().any(|r| r["codec"] == anchor && r["source"] == "sb3-extra-buffers"), "{anchor} anchor");
     }
