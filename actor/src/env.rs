@@ -132,7 +132,7 @@ pub struct EnvObs {
     pub vector: Vec<f32>,
     /// The frames a rollout step carries (the newest only, for SS(k)).
     pub frames: Vec<EncodedFrame>,
-    /// With capture on: the RGB frame (LZ4) and the ground-truth mask, for
+    /// With capture on: the RGB frame (lz4-planar) and the ground-truth mask, for
     /// episode logs; empty otherwise.
     pub capture: Vec<EncodedFrame>,
     /// With capture on: the game variables this frame shows.

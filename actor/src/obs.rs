@@ -5,7 +5,7 @@
 //! masks one env step apart, oldest first, filled with copies of the first
 //! mask at reset. The actor feeds the assembled bytes to its own policy; on
 //! the wire a step carries only the newest frames ([`Representation::wire_frames`]:
-//! lz4 RGB and/or a segv1 mask) and the learner rebuilds SS(k) stacks.
+//! lz4-planar RGB and/or a segv1 mask) and the learner rebuilds SS(k) stacks.
 
 use std::collections::VecDeque;
 

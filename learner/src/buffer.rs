@@ -1,5 +1,5 @@
 //! The compressed rollout buffer: observations stay in their wire encoding
-//! (segv1 masks, lz4 RGB) until a minibatch needs them, and decode straight
+//! (segv1 masks, lz4-planar RGB) until a minibatch needs them, and decode straight
 //! into the batch. Each frame is kept once; SS(k) stacks are rebuilt at
 //! sample time from the last k masks of the episode (the first mask repeated
 //! at an episode start, as the actor's stack does).

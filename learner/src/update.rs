@@ -98,6 +98,13 @@ pub fn update(
     // Python module raises on it instead); it is left out of that epoch.
     let batch_norm = policy.has_batch_norm();
     let batches: Vec<&[usize]> = orders.iter().flat_map(|o| minibatches(o, batch, batch_norm)).collect();
+    if batches.is_empty() && n > 0 && config.n_epochs > 0 {
+        return Err(crate::Error::Rollout(format!(
+            "no minibatch to train on: {n} samples at batch_size {}, and this network's batch norm needs at \
+             least 2 samples per minibatch (thesis: 32)",
+            config.batch_size
+        )));
+    }
     let kind = policy.input_kind();
     let mut sum = StepStats::default();
     let mut count = 0u32;
@@ -240,6 +247,10 @@ mod tests {
         for (name, t) in policy.var_store().variables() {
             assert!(bool::try_from(t.isfinite().all()).unwrap(), "{name} is not finite");
         }
+        // Batch size 1 leaves no minibatch at all: an error, not an update that trains nothing.
+        let one = PpoConfig { batch_size: 1, ..config };
+        let err = update(&policy, &mut adam, &r, &one, 0, &mut SplitMix64(5), Device::Cpu, Decoding::Inline);
+        assert!(err.unwrap_err().to_string().contains("at least 2 samples"));
     }
 
     #[test]

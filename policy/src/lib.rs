@@ -22,6 +22,7 @@
 
 pub mod net;
 pub mod obs;
+mod omp;
 pub mod spec;
 pub mod weights;
 

@@ -6,6 +6,9 @@
 //! batch into floats the way the thesis fed them: RGB / 255, and class ids as
 //! `id * 20 / 255` (the thesis scaled ids by 20 to spread them over 0..255).
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, PoisonError};
+
 use segdoom_codec::{COPY_ABOVE, FrameKind, append_spans, decode_frame, decode_frame_planes};
 use segdoom_proto::v1::EncodedFrame;
 use tch::{Device, Kind, Tensor};
@@ -197,6 +200,7 @@ pub fn decode_batch_as<F: AsRef<[EncodedFrame]> + Sync>(
     let n = batch.len();
     let mut rgb = vec![0u8; if has_rgb { n * plane * 3 } else { 0 }];
     let mut mask_frames = Vec::with_capacity(n * masks_per_obs);
+    let mut interleaved = Vec::new();
     for (i, frames) in batch.iter().enumerate() {
         let frames = frames.as_ref();
         check_frames(spec, frames)?;
@@ -204,7 +208,9 @@ pub fn decode_batch_as<F: AsRef<[EncodedFrame]> + Sync>(
             if f.channels == 1 {
                 mask_frames.push(f);
             } else {
-                decode_frame(f, &mut rgb[i * plane * 3..][..plane * 3]).map_err(|e| Error::Obs(e.to_string()))?;
+                // Channels first, as the network reads them (lz4-planar: no transpose at all).
+                let out = &mut rgb[i * plane * 3..][..plane * 3];
+                decode_frame_planes(f, out, &mut interleaved).map_err(|e| Error::Obs(e.to_string()))?;
             }
         }
     }
@@ -224,7 +230,7 @@ pub fn decode_batch_as<F: AsRef<[EncodedFrame]> + Sync>(
         }
     };
     let x = if has_rgb {
-        let rgb = Tensor::from_slice(&rgb).view([n, h, w, 3]).to_device(device).permute([0, 3, 1, 2]);
+        let rgb = Tensor::from_slice(&rgb).view([n, 3, h, w]).to_device(device);
         if masks_per_obs > 0 { Tensor::cat(&[rgb, masks], 1) } else { rgb }
     } else {
         masks
@@ -265,9 +271,11 @@ fn decode_on_host<F: AsRef<[EncodedFrame]> + Sync>(spec: &NetworkSpec, batch: &[
     Ok(x)
 }
 
-/// Decodes `batch` into consecutive observations of `out`, over up to
-/// libtorch's thread count of scoped threads (every one joined before the
-/// first error is returned).
+/// Decodes `batch` into consecutive observations of `out`, in up to
+/// libtorch's thread count of parts, on libtorch's own OpenMP team where
+/// there is one (`crate::omp`; its threads are spinning anyway between
+/// torch ops), else on scoped threads. Every part is decoded before the
+/// first part's error is returned.
 fn fill_observations<F: AsRef<[EncodedFrame]> + Sync, T: Copy + Send + Sync>(
     spec: &NetworkSpec,
     batch: &[F],
@@ -287,15 +295,29 @@ fn fill_observations<F: AsRef<[EncodedFrame]> + Sync, T: Copy + Send + Sync>(
         return fill(batch, out);
     }
     let per_thread = batch.len().div_ceil(threads);
-    std::thread::scope(|s| {
-        let jobs: Vec<_> = batch
-            .chunks(per_thread)
-            .zip(out.chunks_mut(per_thread * per_obs))
-            .map(|(b, o)| s.spawn(move || fill(b, o)))
-            .collect();
-        jobs.into_iter()
-            .try_for_each(|j| j.join().unwrap_or_else(|_| Err(Error::Obs("a decoding thread panicked".into()))))
-    })
+    let parts: Vec<Mutex<(&[F], &mut [T])>> =
+        batch.chunks(per_thread).zip(out.chunks_mut(per_thread * per_obs)).map(Mutex::new).collect();
+    let results: Vec<Mutex<Result<()>>> = parts.iter().map(|_| Mutex::new(Ok(()))).collect();
+    let next = AtomicUsize::new(0);
+    // Each thread takes parts until none is left (a team may be smaller).
+    let work = || {
+        loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            let (Some(part), Some(result)) = (parts.get(i), results.get(i)) else { break };
+            let mut part = part.lock().unwrap_or_else(PoisonError::into_inner);
+            let (b, o) = &mut *part;
+            *result.lock().unwrap_or_else(PoisonError::into_inner) = fill(b, o);
+        }
+    };
+    let panicked = || Error::Obs("a decoding thread panicked".into());
+    if !crate::omp::run_on_team(threads, &work).map_err(|()| panicked())? {
+        std::thread::scope(|s| {
+            let helpers: Vec<_> = (1..threads).map(|_| s.spawn(work)).collect();
+            work();
+            helpers.into_iter().try_for_each(|h| h.join().map_err(|_| panicked()))
+        })?;
+    }
+    results.into_iter().try_for_each(|r| r.into_inner().unwrap_or_else(PoisonError::into_inner))
 }
 
 /// Rebuilds `[N, H, W]` uint8 masks on `device` from their spans
@@ -436,12 +458,21 @@ mod tests {
             })
             .collect();
         assert!(obs.len() * 4 * (h * w) as usize > 2 * PARALLEL_MIN);
-        // The reference goes through uint8 tensors, torch's permute and cat,
-        // and preprocess (the path a GPU takes).
+        // The reference goes through uint8 tensors, torch's cat and
+        // preprocess (the path a GPU takes).
         let reference = decode_batch_at(&spec, &obs, Device::Cpu, MaskDecode::Device).unwrap();
         let floats = decode_batch(&spec, &obs, Device::Cpu).unwrap();
         assert_eq!(floats.kind(), Kind::Float);
         assert!(floats.equal(&reference), "the one-pass float decode differs");
+        // Both read RGB as planes: check those against the pixels read
+        // interleaved and permuted by torch.
+        for (i, o) in obs.iter().enumerate() {
+            let mut px = vec![0u8; (h * w * 3) as usize];
+            decode_frame(&o[0], &mut px).unwrap();
+            let planes = Tensor::from_slice(&px).view([i64::from(h), i64::from(w), 3]).permute([2, 0, 1]);
+            let got = (floats.get(i as i64).narrow(0, 0, 3) * 255.0).round().to_kind(Kind::Uint8);
+            assert!(got.equal(&planes), "observation {i}: RGB planes");
+        }
         let low = decode_batch_as(&spec, &obs, Device::Cpu, MaskDecode::Host, Kind::BFloat16).unwrap();
         assert_eq!(low.kind(), Kind::BFloat16);
         assert!(low.equal(&reference.to_kind(Kind::BFloat16)), "bf16 must round as torch does");

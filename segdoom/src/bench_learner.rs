@@ -151,18 +151,18 @@ fn rollout(spec: &NetworkSpec, streams: &[Vec<Step>], per_env: usize) -> anyhow:
     Ok(r)
 }
 
-/// Our update (float32 and bf16) and SB3's on the first `samples` samples, `repeat` rounds.
 /// `streams` with every RGB frame re-encoded as interleaved `lz4`.
 fn with_interleaved_rgb(streams: &[Vec<Step>]) -> anyhow::Result<Vec<Vec<Step>>> {
     let mut out = streams.to_vec();
     for f in out.iter_mut().flatten().flat_map(|s| s.frames.iter_mut()).filter(|f| f.channels == 3) {
-        let mut pixels = vec![0; (f.height * f.width * 3) as usize];
+        let mut pixels = vec![0; segdoom_codec::checked_frame_bytes(f.height, f.width, 3)?];
         segdoom_codec::decode_frame(f, &mut pixels)?;
         *f = segdoom_codec::encode_image(segdoom_codec::ImageCodec::Lz4, &pixels, f.height, f.width, 3)?;
     }
     Ok(out)
 }
 
+/// Our update (float32 and bf16) and SB3's on the first `samples` samples, `repeat` rounds.
 fn throughput(
     name: &'static str,
     spec: &NetworkSpec,
@@ -246,14 +246,19 @@ fn throughput(
     for round in 0..args.repeat {
         tracing::info!(round = round + 1, of = args.repeat, "segdoom f32, segdoom bf16, SB3");
         let f = timed(Precision::F32)?;
+        // The interleaved-lz4 bf16 update runs beside the planar one, before
+        // it in odd rounds and after it in even ones, so neither has the
+        // better place.
+        let lz4 = || interleaved.as_ref().map(|r| timed_on(r, Precision::Bf16)).transpose();
+        let early = if round % 2 == 1 { lz4()? } else { None };
         let b = timed(Precision::Bf16)?;
+        let late = if round % 2 == 0 { lz4()? } else { None };
         ours.push(samples / f.seconds);
         low.push(samples / b.seconds);
         sb3.push(samples / sb3_seconds()?);
         wait.push(f.decode_seconds / f.seconds);
         low_wait.push(b.decode_seconds / b.seconds);
-        if let Some(r) = &interleaved {
-            let b = timed_on(r, Precision::Bf16)?;
+        if let Some(b) = early.or(late) {
             lz4_low.push(samples / b.seconds);
             lz4_wait.push(b.decode_seconds / b.seconds);
         }

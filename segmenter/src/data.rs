@@ -1,8 +1,8 @@
 //! Segmentation datasets from episode logs: every `CaptureFrame` that holds
 //! both the RGB frame and the ground-truth mask (what `segdoom recorder`
 //! writes, or `segdoom replay dataset` extracts). Frames stay encoded (LZ4
-//! RGB, segv1 masks: ~30 KB instead of ~110 KB a frame) until a batch needs
-//! them.
+//! RGB, planar or interleaved; segv1 masks: ~30 KB instead of ~110 KB a
+//! frame) until a batch needs them.
 
 use std::path::PathBuf;
 
@@ -15,7 +15,7 @@ use crate::{Error, Result};
 /// One frame with its mask.
 #[derive(Debug, Clone)]
 pub struct Sample {
-    /// LZ4 RGB, `H x W x 3`.
+    /// RGB, `H x W x 3` (any image codec: actors capture lz4-planar).
     pub rgb: EncodedFrame,
     /// The ground-truth mask, `H x W`.
     pub ss: EncodedFrame,

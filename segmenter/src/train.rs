@@ -173,6 +173,8 @@ pub fn train(
         let state: TrainState = read_json(&ckpt.join("state.json"))?;
         let mut opts = state.options.clone().ok_or_else(|| Error::Config("the checkpoint has no options".into()))?;
         opts.max_minutes = options.max_minutes;
+        // Saved by another version, or edited: the same checks as a new run.
+        opts.validate()?;
         let model = Segmenter::load(&ckpt.join("model.safetensors"), None, device)?;
         let mut adam = Adam::with_eps(opts.lr, 1e-8);
         let named = Tensor::read_safetensors(ckpt.join("optimizer.safetensors")).map_err(Error::Torch)?;
@@ -257,14 +259,7 @@ pub fn train(
             });
         }
         // Before anything is saved: the last checkpoint stays the last good one.
-        if let Some(name) = model.non_finite() {
-            return Err(Error::Data(format!(
-                "training diverged in epoch {}: {name} holds NaN or infinite values; the checkpoint in {} is \
-                 from before it (lower --lr and train again)",
-                state.epoch + 1,
-                ckpt.display()
-            )));
-        }
+        refuse_non_finite(&model, &ckpt, state.epoch + 1)?;
         state.epoch += 1;
         state.batch_in_epoch = 0;
         let val = held_out(&model, data, &val_idx, opts.batch)?;
@@ -291,6 +286,7 @@ pub fn train(
     }
     if stopped_early {
         state.seconds = seconds_before + started.elapsed().as_secs_f64();
+        refuse_non_finite(&model, &ckpt, state.epoch + 1)?;
         checkpoint(out, &model, &adam, &state)?;
         last_val = held_out(&model, data, &val_idx, opts.batch)?;
         tracing::info!(step = state.step, "stopped early; `--resume` continues from here");
@@ -305,6 +301,21 @@ pub fn train(
         val: last_val.map(|c| crate::eval::IouRow::new("held out", val_idx.len(), &c)),
         stopped_early,
     })
+}
+
+/// An error when a weight or batch-norm statistic of `model` is NaN or
+/// infinite (every prediction would be class 0), naming it and saying what
+/// the checkpoint in `ckpt` still holds.
+fn refuse_non_finite(model: &Segmenter, ckpt: &Path, epoch: u32) -> Result<()> {
+    let Some(name) = model.non_finite() else { return Ok(()) };
+    let kept = if ckpt.join("state.json").exists() {
+        format!("the checkpoint in {} is from before it", ckpt.display())
+    } else {
+        "nothing was saved".to_string()
+    };
+    Err(Error::Data(format!(
+        "training diverged in epoch {epoch}: {name} holds NaN or infinite values; {kept} (lower --lr and train again)"
+    )))
 }
 
 /// One Adam step on the frames at `indices`; returns the loss.
