@@ -100,7 +100,9 @@ pub fn decode_frame_planes(frame: &EncodedFrame, out: &mut [u8], scratch: &mut V
     let kind = FrameKind::of(frame)?;
     checked_frame_bytes(frame.height, frame.width, frame.channels)?;
     match kind {
-        FrameKind::Mask(_) => return decode_frame(frame, out),
+        FrameKind::Mask(c) => {
+            c.decode(&frame.data, MaskShape::new(frame.height, frame.width), frame.num_classes, out)?
+        }
         FrameKind::Image(c) => c.decode_planes(&frame.data, frame.height, frame.width, frame.channels, out, scratch)?,
     }
     Ok(kind)

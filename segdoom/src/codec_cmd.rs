@@ -229,10 +229,10 @@ fn image_row(frames: &Frames, codec: ImageCodec, repeat: u32, planes: bool) -> a
     let scratch = std::cell::RefCell::new(Vec::new());
     let frame_len = frames.shape.pixels()? * 3;
     let expected: Vec<u8> = if planes {
-        let plane = frame_len / 3;
-        let mut out = Vec::with_capacity(frames.rgb.len());
-        for f in frames.rgb.chunks_exact(frame_len) {
-            out.extend((0..3).flat_map(|c| (0..plane).map(move |i| f[3 * i + c])));
+        // The raw codec's planes are the frames' planes (tested in the codec crate).
+        let mut out = vec![0; frames.rgb.len()];
+        for (f, o) in frames.rgb.chunks_exact(frame_len).zip(out.chunks_exact_mut(frame_len)) {
+            ImageCodec::Raw.decode_planes(f, h, w, 3, o, &mut scratch.borrow_mut())?;
         }
         out
     } else {
