@@ -1,9 +1,10 @@
-//! Round-trip properties and bad-input behaviour of every mask codec.
+//! Round-trip properties and bad-input behaviour of every mask codec, and
+//! bad-input behaviour of the image codecs.
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use proptest::prelude::*;
-use segdoom_codec::{CodecError, MaskCodec, MaskShape};
+use segdoom_codec::{CodecError, ImageCodec, MaskCodec, MaskShape};
 
 /// Masks shaped like segmentation frames: a few rectangles over a background,
 /// plus random noise pixels.
@@ -87,6 +88,55 @@ proptest! {
             let mut out = vec![0; mask.len()];
             if codec.decode(&enc, shape, k, &mut out).is_ok() {
                 prop_assert!(out.iter().all(|&v| u32::from(v) < k));
+            }
+        }
+    }
+}
+
+/// An RGB image of flat rectangles over a horizontal gradient, which LZ4
+/// encodes with both matches and literals (as it does Doom frames).
+fn blocky_image() -> impl Strategy<Value = (u32, u32, Vec<u8>)> {
+    (blocky_mask(), any::<u8>()).prop_map(|((shape, _, mask), seed)| {
+        let img = mask
+            .iter()
+            .enumerate()
+            .flat_map(|(i, &v)| {
+                let ramp = (i % shape.width as usize * 3) as u8;
+                [v.wrapping_mul(40) ^ seed, v.wrapping_mul(40).wrapping_add(ramp), ramp ^ seed]
+            })
+            .collect();
+        (shape.height, shape.width, img)
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 300, .. ProptestConfig::default() })]
+
+    /// Damaged RGB encodings (bytes changed, a range overwritten, cut short,
+    /// into a short or long buffer) give an error or a whole image, never a
+    /// panic: the LZ4 decoder checks every length and offset it reads.
+    #[test]
+    fn damaged_images_never_panic(
+        (h, w, img) in blocky_image(),
+        at in any::<prop::sample::Index>(),
+        with in prop::collection::vec(any::<u8>(), 1..24),
+        cut in any::<prop::sample::Index>(),
+        slack in -3i64..=3,
+    ) {
+        for codec in ImageCodec::ALL {
+            let mut enc = Vec::new();
+            codec.encode(&img, h, w, 3, &mut enc).expect("encode");
+            let start = at.index(enc.len());
+            for (b, x) in enc[start..].iter_mut().zip(&with) {
+                *b ^= x | 1;
+            }
+            enc.truncate(enc.len() - cut.index(enc.len()) / 8);
+            let mut out = vec![0; (img.len() as i64 + slack).max(0) as usize];
+            let mut scratch = Vec::new();
+            let pixels = codec.decode(&enc, h, w, 3, &mut out);
+            let planes = codec.decode_planes(&enc, h, w, 3, &mut out, &mut scratch);
+            if slack != 0 {
+                prop_assert!(pixels.is_err() && planes.is_err(), "{codec:?} into {} bytes", out.len());
             }
         }
     }

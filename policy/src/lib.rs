@@ -20,6 +20,7 @@
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
+mod convert;
 pub mod net;
 pub mod obs;
 mod omp;

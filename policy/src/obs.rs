@@ -13,7 +13,7 @@ use segdoom_codec::{COPY_ABOVE, FrameKind, append_spans, decode_frame, decode_fr
 use segdoom_proto::v1::EncodedFrame;
 use tch::{Device, Kind, Tensor};
 
-use crate::{Error, NetworkSpec, Representation, Result, bf16_bits};
+use crate::{Error, NetworkSpec, Representation, Result};
 
 /// Scale of a class id in the input (thesis: id * 20, then / 255).
 pub const SS_SCALE: f64 = 20.0 / 255.0;
@@ -83,21 +83,22 @@ pub fn decode_observation(
     out: &mut [u8],
     scratch: &mut Vec<u8>,
 ) -> Result<()> {
-    let identity: [u8; 256] = std::array::from_fn(|b| b as u8);
-    decode_observation_with(spec, frames, out, (scratch, &mut Vec::new()), &vec![identity; ss_channels(spec).len()])
+    let copy = |_: usize, src: &[u8], out: &mut [u8]| out.copy_from_slice(src);
+    decode_observation_with(spec, frames, out, (scratch, &mut Vec::new()), &copy)
 }
 
-/// [`decode_observation`] through a per-channel table from byte to output
-/// element (`tables[c][byte]`), so the input scaling costs no pass of its
-/// own. Each frame decodes to its planes in `planes` (interleaved RGB codecs
-/// through `interleaved`; `lz4-planar`, what actors send, decodes to planes
-/// directly, in ~0.6x the time of interleaved LZ4 and without a transpose).
+/// [`decode_observation`] with each channel's plane of bytes written into
+/// `out` by `convert(channel, bytes, out)`, so the input scaling costs no
+/// pass of its own. Each frame decodes to its planes in `planes`
+/// (interleaved RGB codecs through `interleaved`; `lz4-planar`, what actors
+/// send, decodes to planes directly, in ~0.6x the time of interleaved LZ4
+/// and without a transpose).
 fn decode_observation_with<T: Copy>(
     spec: &NetworkSpec,
     frames: &[EncodedFrame],
     out: &mut [T],
     (planes, interleaved): (&mut Vec<u8>, &mut Vec<u8>),
-    tables: &[[T; 256]],
+    convert: &impl Fn(usize, &[u8], &mut [T]),
 ) -> Result<()> {
     let plane = (spec.height * spec.width) as usize;
     if out.len() != plane * ss_channels(spec).len() {
@@ -113,12 +114,10 @@ fn decode_observation_with<T: Copy>(
         let channels = f.channels as usize;
         planes.resize(plane * channels, 0);
         decode_frame_planes(f, planes, interleaved).map_err(|e| Error::Obs(e.to_string()))?;
-        // check_frames matched the frames' channels to the tables and `out`.
+        // check_frames matched the frames' channels to `out`.
         let dst = out[channel * plane..(channel + channels) * plane].chunks_exact_mut(plane.max(1));
-        for ((o, src), t) in dst.zip(planes.chunks_exact(plane.max(1))).zip(&tables[channel..]) {
-            for (o, &b) in o.iter_mut().zip(src) {
-                *o = t[usize::from(b)];
-            }
+        for (c, (o, src)) in dst.zip(planes.chunks_exact(plane.max(1))).enumerate() {
+            convert(channel + c, src, o);
         }
         channel += channels;
     }
@@ -258,14 +257,13 @@ fn decode_on_host<F: AsRef<[EncodedFrame]> + Sync>(spec: &NetworkSpec, batch: &[
     match kind {
         Kind::BFloat16 => {
             let out = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<u16>(), total) };
-            let tables: Vec<[u16; 256]> =
-                scales.iter().map(|&s| std::array::from_fn(|b| bf16_bits(b as f32 * s))).collect();
-            fill_observations(spec, batch, out, &tables)?;
+            let convert = |c: usize, src: &[u8], out: &mut [u16]| crate::convert::bytes_to_bf16(src, out, scales[c]);
+            fill_observations(spec, batch, out, &convert)?;
         }
         _ => {
             let out = unsafe { std::slice::from_raw_parts_mut(x.data_ptr().cast::<f32>(), total) };
-            let tables: Vec<[f32; 256]> = scales.iter().map(|&s| std::array::from_fn(|b| b as f32 * s)).collect();
-            fill_observations(spec, batch, out, &tables)?;
+            let convert = |c: usize, src: &[u8], out: &mut [f32]| crate::convert::bytes_to_f32(src, out, scales[c]);
+            fill_observations(spec, batch, out, &convert)?;
         }
     }
     Ok(x)
@@ -280,13 +278,13 @@ fn fill_observations<F: AsRef<[EncodedFrame]> + Sync, T: Copy + Send + Sync>(
     spec: &NetworkSpec,
     batch: &[F],
     out: &mut [T],
-    tables: &[[T; 256]],
+    convert: &(impl Fn(usize, &[u8], &mut [T]) + Sync),
 ) -> Result<()> {
     let per_obs = out.len() / batch.len().max(1);
     let fill = |batch: &[F], out: &mut [T]| -> Result<()> {
         let (mut planes, mut interleaved) = (Vec::new(), Vec::new());
         for (frames, o) in batch.iter().zip(out.chunks_exact_mut(per_obs)) {
-            decode_observation_with(spec, frames.as_ref(), o, (&mut planes, &mut interleaved), tables)?;
+            decode_observation_with(spec, frames.as_ref(), o, (&mut planes, &mut interleaved), convert)?;
         }
         Ok(())
     };
@@ -442,8 +440,11 @@ mod tests {
 
     #[test]
     fn host_decoding_fills_float_and_bf16_batches_across_threads() {
-        // Big enough to be split over threads; the RGB bytes take every value.
-        let (h, w) = (48u32, 64u32);
+        // Big enough to be split over threads, planes large enough for
+        // streaming stores and of a size that leaves most planes unaligned;
+        // the RGB bytes take every value.
+        let (h, w) = (97u32, 190u32);
+        assert!((h * w) as usize > crate::convert::STREAM_MIN && (h * w) % 16 != 0);
         let spec = NetworkSpec::thesis(Representation::RgbSs, 1).with_frame(h, w);
         let obs: Vec<Vec<EncodedFrame>> = (0..24u32)
             .map(|i| {
