@@ -112,17 +112,21 @@ fn blocky_image() -> impl Strategy<Value = (u32, u32, Vec<u8>)> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 300, .. ProptestConfig::default() })]
 
-    /// Damaged RGB encodings (bytes changed, a range overwritten, cut short,
-    /// into a short or long buffer) give an error or a whole image, never a
-    /// panic: the LZ4 decoder checks every length and offset it reads.
+    /// Damaged RGB encodings (bytes changed, a range overwritten, cut
+    /// short) give an error or an image, never a panic, and the decoder
+    /// writes nothing outside its output: the LZ4 decoder (lz4_flex's
+    /// pointer decoder, Cargo.toml) checks every length and offset it reads,
+    /// and guard bytes around the output would show a copy that ran past it
+    /// (its fast paths copy 16 and 18 bytes at a time). Undefined behaviour
+    /// short of that is for the `decode_lz4` fuzz target under a sanitizer.
     #[test]
     fn damaged_images_never_panic(
         (h, w, img) in blocky_image(),
         at in any::<prop::sample::Index>(),
         with in prop::collection::vec(any::<u8>(), 1..24),
         cut in any::<prop::sample::Index>(),
-        slack in -3i64..=3,
     ) {
+        const GUARD: usize = 64;
         for codec in ImageCodec::ALL {
             let mut enc = Vec::new();
             codec.encode(&img, h, w, 3, &mut enc).expect("encode");
@@ -131,12 +135,16 @@ proptest! {
                 *b ^= x | 1;
             }
             enc.truncate(enc.len() - cut.index(enc.len()) / 8);
-            let mut out = vec![0; (img.len() as i64 + slack).max(0) as usize];
+            let mut buf = vec![0xa5; img.len() + 2 * GUARD];
             let mut scratch = Vec::new();
-            let pixels = codec.decode(&enc, h, w, 3, &mut out);
-            let planes = codec.decode_planes(&enc, h, w, 3, &mut out, &mut scratch);
-            if slack != 0 {
-                prop_assert!(pixels.is_err() && planes.is_err(), "{codec:?} into {} bytes", out.len());
+            let _ = codec.decode(&enc, h, w, 3, &mut buf[GUARD..GUARD + img.len()]);
+            let _ = codec.decode_planes(&enc, h, w, 3, &mut buf[GUARD..GUARD + img.len()], &mut scratch);
+            let untouched = |g: &[u8]| g.iter().all(|&b| b == 0xa5);
+            prop_assert!(untouched(&buf[..GUARD]) && untouched(&buf[GUARD + img.len()..]), "{codec:?} wrote past its output");
+            // An output of the wrong size is refused before decoding.
+            for len in [img.len() - 1, img.len() + 1] {
+                prop_assert!(codec.decode(&enc, h, w, 3, &mut buf[..len]).is_err(), "{codec:?}");
+                prop_assert!(codec.decode_planes(&enc, h, w, 3, &mut buf[..len], &mut scratch).is_err(), "{codec:?}");
             }
         }
     }

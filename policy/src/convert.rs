@@ -77,8 +77,9 @@ mod x86 {
 
     use super::{STREAM_MIN, portable_bf16, portable_f32};
 
-    /// Bytes to align the output to, for streaming stores.
-    const ALIGN: usize = 32;
+    /// Bytes to align the output to, for streaming stores: a cache line, so
+    /// every line the loop writes is written whole.
+    const ALIGN: usize = 64;
 
     /// Elements before `ptr` reaches [`ALIGN`] (all of `len` when it never
     /// does: an element size that does not divide it).
@@ -97,7 +98,8 @@ mod x86 {
         _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(bytes)), scale)
     }
 
-    /// Rounds 8 float32 lanes (none NaN) to bfloat16 bits, nearest even,
+    /// Rounds 8 float32 lanes (none NaN: a finite scale times a byte is
+    /// never NaN) to bfloat16 bits, nearest even,
     /// as `crate::bf16_bits` does, in the low 16 bits of each lane.
     #[target_feature(enable = "avx2")]
     fn round_bf16(x: __m256) -> __m256i {
@@ -123,7 +125,7 @@ mod x86 {
         for k in 0..lanes {
             let i = start + 8 * k;
             // SAFETY: i + 8 <= n bounds both slices; out + i is 32-byte
-            // aligned (start aligned it; 8 floats are 32 bytes).
+            // aligned (start aligned it to 64; 8 floats are 32 bytes).
             unsafe { _mm256_stream_ps(out.as_mut_ptr().add(i), scaled(src.as_ptr().add(i), s)) };
         }
         // Streaming stores are weakly ordered: make them visible before
@@ -140,7 +142,9 @@ mod x86 {
     #[target_feature(enable = "avx2")]
     pub unsafe fn to_bf16(src: &[u8], out: &mut [u16], scale: f32) {
         let n = src.len().min(out.len());
-        if n < STREAM_MIN {
+        // A scale that is not finite can make NaN products, which
+        // `round_bf16` does not turn into `bf16_bits`' quiet NaN.
+        if n < STREAM_MIN || !scale.is_finite() {
             return portable_bf16(src, out, scale);
         }
         let start = head(out.as_ptr(), n);
@@ -150,7 +154,7 @@ mod x86 {
         for k in 0..blocks {
             let i = start + 16 * k;
             // SAFETY: i + 16 <= n bounds both slices; out + i is 32-byte
-            // aligned (start aligned it; 16 bfloat16 are 32 bytes).
+            // aligned (start aligned it to 64; 16 bfloat16 are 32 bytes).
             unsafe {
                 let lo = round_bf16(scaled(src.as_ptr().add(i), s));
                 let hi = round_bf16(scaled(src.as_ptr().add(i + 8), s));
@@ -172,31 +176,75 @@ mod tests {
 
     const GUARD: usize = 40;
 
-    /// Every byte, at every alignment of the output and lengths on both
-    /// sides of the streaming threshold, against the scalar formula.
+    type Kernels = (&'static str, fn(&[u8], &mut [f32], f32), fn(&[u8], &mut [u16], f32));
+
+    /// The portable kernels (what a CPU without AVX2 runs), the AVX2 ones
+    /// where the CPU has it, and the dispatching functions.
+    fn kernels() -> Vec<Kernels> {
+        let mut k: Vec<Kernels> = vec![("portable", |s, o, x| portable_f32(s, o, x), |s, o, x| portable_bf16(s, o, x))];
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            k.push((
+                "avx2",
+                // SAFETY: the CPU has AVX2 (checked just above).
+                |s, o, x| unsafe { x86::to_f32(s, o, x) },
+                // SAFETY: as above.
+                |s, o, x| unsafe { x86::to_bf16(s, o, x) },
+            ));
+        }
+        k.push(("dispatch", bytes_to_f32, bytes_to_bf16));
+        k
+    }
+
+    /// Every byte, at every alignment of the output to a cache line and
+    /// lengths on both sides of the streaming threshold, against the scalar
+    /// formula.
     #[test]
     fn every_byte_matches_the_scalar_product() {
         // 259/256 puts products exactly halfway between two bfloat16 values
         // (1 * 259/256 lies 1.5 bfloat16 steps above 1), where rounding to
         // even, not up or down, decides.
         let scales = [1.0 / 255.0, crate::obs::SS_SCALE as f32, 1.0, 0.3, 259.0 / 256.0];
-        for len in [0, 1, 15, 17, STREAM_MIN - 1, STREAM_MIN, STREAM_MIN + 37, 3 * STREAM_MIN + 5] {
-            let src: Vec<u8> = (0..len).map(|i| (i * 7 + i / 256) as u8).collect();
-            for offset in 0..4 {
-                for &s in &scales {
-                    // Guards on both sides show nothing outside the output is written.
-                    let mut f = vec![f32::NAN; len + offset + GUARD];
-                    bytes_to_f32(&src, &mut f[offset..offset + len], s);
-                    let mut h = vec![0xffff_u16; len + offset + GUARD];
-                    bytes_to_bf16(&src, &mut h[offset..offset + len], s);
-                    for (i, &b) in src.iter().enumerate() {
-                        let want = f32::from(b) * s;
-                        assert_eq!(f[offset + i].to_bits(), want.to_bits(), "f32 len {len} offset {offset} at {i}");
-                        assert_eq!(h[offset + i], bf16_bits(want), "bf16 len {len} offset {offset} at {i}");
+        for (name, to_f32, to_bf16) in kernels() {
+            for len in [0, 1, 15, 17, STREAM_MIN - 1, STREAM_MIN, STREAM_MIN + 37, 3 * STREAM_MIN + 5] {
+                let src: Vec<u8> = (0..len).map(|i| (i * 7 + i / 256) as u8).collect();
+                for offset in 0..32 {
+                    for &s in &scales {
+                        // Guards on both sides show nothing outside the output is written.
+                        let mut f = vec![f32::NAN; len + offset + GUARD];
+                        to_f32(&src, &mut f[offset..offset + len], s);
+                        let mut h = vec![0xffff_u16; len + offset + GUARD];
+                        to_bf16(&src, &mut h[offset..offset + len], s);
+                        for (i, &b) in src.iter().enumerate() {
+                            let want = f32::from(b) * s;
+                            let got = (f[offset + i].to_bits(), h[offset + i]);
+                            assert_eq!(
+                                got,
+                                (want.to_bits(), bf16_bits(want)),
+                                "{name} len {len} offset {offset} at {i}"
+                            );
+                        }
+                        let outside = |i: usize| i < offset || i >= offset + len;
+                        assert!((0..f.len()).filter(|&i| outside(i)).all(|i| f[i].is_nan() && h[i] == 0xffff));
                     }
-                    let outside = |i: usize| i < offset || i >= offset + len;
-                    assert!((0..f.len()).filter(|&i| outside(i)).all(|i| f[i].is_nan() && h[i] == 0xffff));
                 }
+            }
+        }
+    }
+
+    /// Scales that are not finite give `bf16_bits`' results too: NaN
+    /// products become its quiet NaN (AVX2 arithmetic alone would give
+    /// x86's negative default NaN, or zero for some NaN scales).
+    #[test]
+    fn scales_that_are_not_finite_match_too() {
+        let src: Vec<u8> = (0..2 * STREAM_MIN).map(|i| i as u8).collect();
+        for (name, _, to_bf16) in kernels() {
+            for s in [f32::NAN, f32::from_bits(0x7fff_ffff), f32::from_bits(0xffff_ffff), f32::INFINITY, -f32::INFINITY]
+            {
+                let mut h = vec![0; src.len()];
+                to_bf16(&src, &mut h, s);
+                let want: Vec<u16> = src.iter().map(|&b| bf16_bits(f32::from(b) * s)).collect();
+                assert_eq!(h, want, "{name} scale {:#x}", s.to_bits());
             }
         }
     }

@@ -93,7 +93,7 @@ pub fn decode_observation(
 /// (interleaved RGB codecs through `interleaved`; `lz4-planar`, what actors
 /// send, decodes to planes directly, in ~0.6x the time of interleaved LZ4
 /// and without a transpose).
-fn decode_observation_with<T: Copy>(
+fn decode_observation_with<T>(
     spec: &NetworkSpec,
     frames: &[EncodedFrame],
     out: &mut [T],
