@@ -2,12 +2,15 @@
 //! on the thesis SS preset against SB3's PPO with 4 `SubprocVecEnv` ViZDoom
 //! envs (the original code's set-up), same rollout size, batch, epochs and
 //! thread count, measured in the same run. Both clocks include starting the
-//! engines, collecting and updating.
+//! engines, collecting and updating. A third side runs the same `segdoom
+//! train` with `learner.precision = "bf16"` (the thesis presets train in
+//! float32, as SB3 does).
 
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use segdoom_policy::Precision;
 use serde::Serialize;
 
 use crate::train_cmd::{TrainConfig, load_config};
@@ -42,6 +45,11 @@ struct Result {
     sb3_seconds: f64,
     sb3_frames_per_second: f64,
     ratio: f64,
+    /// The same `segdoom train` with `learner.precision = "bf16"` (SB3 has
+    /// no such mode; the thesis presets train in float32 as SB3 does).
+    bf16_seconds: f64,
+    bf16_frames_per_second: f64,
+    bf16_ratio: f64,
 }
 
 fn segdoom_side(config: &TrainConfig, dir: &std::path::Path) -> anyhow::Result<f64> {
@@ -120,10 +128,16 @@ pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
     let theirs = dir.path().join("sb3");
     std::fs::create_dir_all(&ours)?;
     std::fs::create_dir_all(&theirs)?;
-    tracing::info!(n_steps = args.n_steps, rollouts = args.rollouts, "segdoom train");
+    tracing::info!(n_steps = args.n_steps, rollouts = args.rollouts, precision = ?config.learner.precision, "segdoom train");
     let segdoom_seconds = segdoom_side(&config, &ours)?;
     tracing::info!("SB3 PPO with SubprocVecEnv");
     let sb3_seconds = sb3_side(&config, args.n_steps, args.rollouts, &theirs)?;
+    tracing::info!("segdoom train, precision bf16");
+    let mut low = config.clone();
+    low.learner.precision = Precision::Bf16;
+    let low_dir = dir.path().join("segdoom-bf16");
+    std::fs::create_dir_all(&low_dir)?;
+    let bf16_seconds = segdoom_side(&low, &low_dir)?;
     let total = config.learner.ppo.total_steps;
     let r = Result {
         steps: total,
@@ -132,6 +146,9 @@ pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
         sb3_seconds,
         sb3_frames_per_second: total as f64 / sb3_seconds,
         ratio: sb3_seconds / segdoom_seconds,
+        bf16_seconds,
+        bf16_frames_per_second: total as f64 / bf16_seconds,
+        bf16_ratio: sb3_seconds / bf16_seconds,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
@@ -150,8 +167,11 @@ pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
             "{:<44} {:>9.1} {:>10.1}",
             "SB3 PPO, 4 SubprocVecEnv (baseline)", r.sb3_seconds, r.sb3_frames_per_second
         );
-        println!("{:<44} {:>9.1} {:>10.1}", "segdoom train", r.segdoom_seconds, r.segdoom_frames_per_second);
-        println!("segdoom / SB3: {:.2}x", r.ratio);
+        let precision = format!("{:?}", config.learner.precision).to_lowercase();
+        let ours = format!("segdoom train ({precision})");
+        println!("{ours:<44} {:>9.1} {:>10.1}", r.segdoom_seconds, r.segdoom_frames_per_second);
+        println!("{:<44} {:>9.1} {:>10.1}", "segdoom train (bf16)", r.bf16_seconds, r.bf16_frames_per_second);
+        println!("segdoom / SB3: {:.2}x ({precision}), {:.2}x (bf16)", r.ratio, r.bf16_ratio);
     }
     Ok(())
 }
