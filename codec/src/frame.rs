@@ -82,28 +82,32 @@ pub fn encode_image(codec: ImageCodec, pixels: &[u8], height: u32, width: u32, c
 /// bytes), checking the header first so a hostile size never reaches an
 /// allocation.
 pub fn decode_frame(frame: &EncodedFrame, out: &mut [u8]) -> Result<FrameKind> {
-    let kind = FrameKind::of(frame)?;
-    checked_frame_bytes(frame.height, frame.width, frame.channels)?;
-    match kind {
-        FrameKind::Mask(c) => {
-            c.decode(&frame.data, MaskShape::new(frame.height, frame.width), frame.num_classes, out)?
-        }
-        FrameKind::Image(c) => c.decode(&frame.data, frame.height, frame.width, frame.channels, out)?,
-    }
-    Ok(kind)
+    decode_frame_with(frame, out, |c, out| c.decode(&frame.data, frame.height, frame.width, frame.channels, out))
 }
 
 /// [`decode_frame`] into channel planes (C x H x W: a mask's one plane is
 /// its pixels), through `scratch` where the codec stores pixels interleaved
 /// ([`ImageCodec::decode_planes`]).
 pub fn decode_frame_planes(frame: &EncodedFrame, out: &mut [u8], scratch: &mut Vec<u8>) -> Result<FrameKind> {
+    decode_frame_with(frame, out, |c, out| {
+        c.decode_planes(&frame.data, frame.height, frame.width, frame.channels, out, scratch)
+    })
+}
+
+/// The header checks and mask decoding both layouts share; `image` decodes
+/// an image frame's data into `out` in its layout.
+fn decode_frame_with(
+    frame: &EncodedFrame,
+    out: &mut [u8],
+    image: impl FnOnce(ImageCodec, &mut [u8]) -> Result<()>,
+) -> Result<FrameKind> {
     let kind = FrameKind::of(frame)?;
     checked_frame_bytes(frame.height, frame.width, frame.channels)?;
     match kind {
         FrameKind::Mask(c) => {
             c.decode(&frame.data, MaskShape::new(frame.height, frame.width), frame.num_classes, out)?
         }
-        FrameKind::Image(c) => c.decode_planes(&frame.data, frame.height, frame.width, frame.channels, out, scratch)?,
+        FrameKind::Image(c) => image(c, out)?,
     }
     Ok(kind)
 }

@@ -53,6 +53,7 @@ struct Result {
 }
 
 fn segdoom_side(config: &TrainConfig, dir: &std::path::Path) -> anyhow::Result<f64> {
+    std::fs::create_dir_all(dir)?;
     let path = dir.join("bench.toml");
     std::fs::write(&path, toml::to_string(config)?)?;
     let exe = std::env::current_exe().context("cannot find the segdoom binary")?;
@@ -124,20 +125,16 @@ pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
     config.run = "bench-train".into();
     config.learner.checkpoint_every = 1000;
     let dir = tempfile::tempdir()?;
-    let ours = dir.path().join("segdoom");
     let theirs = dir.path().join("sb3");
-    std::fs::create_dir_all(&ours)?;
     std::fs::create_dir_all(&theirs)?;
     tracing::info!(n_steps = args.n_steps, rollouts = args.rollouts, precision = ?config.learner.precision, "segdoom train");
-    let segdoom_seconds = segdoom_side(&config, &ours)?;
+    let segdoom_seconds = segdoom_side(&config, &dir.path().join("segdoom"))?;
     tracing::info!("SB3 PPO with SubprocVecEnv");
     let sb3_seconds = sb3_side(&config, args.n_steps, args.rollouts, &theirs)?;
     tracing::info!("segdoom train, precision bf16");
     let mut low = config.clone();
     low.learner.precision = Precision::Bf16;
-    let low_dir = dir.path().join("segdoom-bf16");
-    std::fs::create_dir_all(&low_dir)?;
-    let bf16_seconds = segdoom_side(&low, &low_dir)?;
+    let bf16_seconds = segdoom_side(&low, &dir.path().join("segdoom-bf16"))?;
     let total = config.learner.ppo.total_steps;
     let r = Result {
         steps: total,
