@@ -109,7 +109,7 @@ impl SegmentClient {
                 "no mask from the segmentation service within {:.1} s: is `segdoom segmenter serve --run {}` \
                  running and reachable?",
                 self.timeout.as_secs_f64(),
-                self.key.as_str().split('/').nth(1).unwrap_or("RUN")
+                segdoom_common::keys::parse(self.key.as_str()).map_or("RUN", |k| k.run)
             );
         }
         Err(Error::Segment(format!(

@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 use prost::Message;
 use segdoom_common::config::Validate;
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
+use segdoom_common::presence::Presence;
 use segdoom_common::shutdown::Shutdown;
 use segdoom_proto::v1::{
     CaptureFrame, ComponentStats, EnvSteps, EpisodeSummary, GameVariables, PolicyWeights, RolloutChunk, Step,
@@ -37,7 +38,8 @@ use crate::{Error, Result};
 pub struct ActorConfig {
     /// The run this actor works for: its keys are `segdoom/<run>/...`.
     pub run: String,
-    /// This actor's id in its keys; default `actor-<pid>`.
+    /// This actor's id in its keys [default: `SEGDOOM_ACTOR_ID`, else the
+    /// host name and a short random suffix].
     pub id: Option<String>,
     /// Environments stepped by this process (thesis: 4 per PPO rollout).
     pub envs: u32,
@@ -140,8 +142,10 @@ impl Validate for ActorConfig {
 impl ActorConfig {
     /// The id this actor uses in its keys.
     pub fn component_id(&self) -> Result<ComponentId> {
-        let id = self.id.clone().unwrap_or_else(|| format!("actor-{}", std::process::id()));
-        ComponentId::new(id).map_err(bus_err)
+        match &self.id {
+            Some(id) => ComponentId::new(id.clone()).map_err(bus_err),
+            None => keys::default_actor_id().map_err(bus_err),
+        }
     }
 }
 
@@ -219,7 +223,8 @@ struct EnvState {
 struct Outbox {
     rollouts: zenoh::pubsub::Publisher<'static>,
     episodes: zenoh::pubsub::Publisher<'static>,
-    stats: zenoh::pubsub::Publisher<'static>,
+    /// Liveliness and stats.
+    stats: Presence,
     /// With `capture` on.
     capture: Option<zenoh::pubsub::Publisher<'static>>,
 }
@@ -251,11 +256,8 @@ pub fn run(
     let run = RunId::new(config.run.clone()).map_err(bus_err)?;
     let id = config.component_id()?;
 
-    let _token = session
-        .liveliness()
-        .declare_token(keys::alive(&run, ComponentKind::Actor, &id).map_err(bus_err)?)
-        .wait()
-        .map_err(bus_err)?;
+    // Refuses to start while another live actor has this id on the run.
+    let presence = Presence::declare(session, &run, ComponentKind::Actor, &id).map_err(bus_err)?;
     let out = Outbox {
         rollouts: session
             .declare_publisher(keys::rollout(&run, &id).map_err(bus_err)?)
@@ -263,7 +265,7 @@ pub fn run(
             .wait()
             .map_err(bus_err)?,
         episodes: session.declare_publisher(keys::episode(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?,
-        stats: session.declare_publisher(keys::stats(&run, &id).map_err(bus_err)?).wait().map_err(bus_err)?,
+        stats: presence,
         // Episode logs are meant to be complete: a slow recorder slows the
         // actor rather than losing frames.
         capture: if config.capture {
@@ -611,7 +613,7 @@ impl ActorLoop<'_> {
     fn publish_stats(&mut self, log: bool) -> Result<()> {
         self.report.policy_version = self.acting.version();
         let r = &self.report;
-        self.out.stats.put(component_stats(&self.id, r).encode_to_vec()).wait().map_err(bus_err)?;
+        self.out.stats.publish_stats(component_stats(&self.id, r).encode_to_vec()).map_err(bus_err)?;
         if log {
             tracing::info!(
                 steps = r.steps,
@@ -691,15 +693,7 @@ fn component_stats(id: &ComponentId, r: &ActorReport) -> ComponentStats {
         ("weights_rejected", r.weights_rejected as f64),
         ("policy_version", r.policy_version as f64),
     ];
-    ComponentStats {
-        component_id: id.to_string(),
-        kind: ComponentKind::Actor.as_str().into(),
-        timestamp_ns: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as u64),
-        values: values.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
-        latencies_ms: Default::default(),
-    }
+    ComponentStats::now(id.as_str(), ComponentKind::Actor.as_str(), &values)
 }
 
 /// Asks `segdoom/<run>/weights/latest`; returns the newest reply's bytes,
@@ -732,23 +726,6 @@ mod tests {
     use super::*;
     use segdoom_common::config::parse_toml;
     use std::path::Path;
-
-    #[test]
-    fn the_example_config_is_valid() {
-        let text = include_str!("../../deploy/actor-map1.toml");
-        // Parsed only: its map paths are relative to the repository root.
-        let c: ActorConfig = toml::from_str(text).unwrap();
-        let EnvConfig::Doom(d) = &c.env else { panic!("doom") };
-        // Its comments say these are the defaults.
-        assert_eq!(
-            ActorConfig { run: "default".into(), env: EnvConfig::default(), ..c.clone() },
-            ActorConfig::default()
-        );
-        assert_eq!(
-            crate::game::GameConfig { wad: None, bots_cfg: None, ..d.game.clone() },
-            crate::game::GameConfig::default()
-        );
-    }
 
     #[test]
     fn configs_parse_strictly_with_thesis_defaults() {

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 use crate::{Error, Result};
 
 /// zenoh session mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Mode {
     /// Talk directly to other peers (the single-machine default).
     Peer,
@@ -45,7 +46,68 @@ pub struct BusArgs {
     pub no_multicast_scouting: bool,
 }
 
+/// The `[bus]` section of a run config: how every role of the run reaches
+/// the bus unless its flags say otherwise.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BusConfig {
+    /// zenoh mode: `peer`, `client` (through a router: clusters) or `router`.
+    pub mode: Option<Mode>,
+    /// Endpoints to connect to, e.g. `["tcp/10.0.0.5:7447"]` (the router).
+    pub connect: Vec<String>,
+    /// Endpoints to listen on.
+    pub listen: Vec<String>,
+    /// A zenoh JSON5 configuration file (relative to the run config).
+    pub zenoh_config: Option<PathBuf>,
+    /// Look for peers by multicast (default: on, zenoh's default).
+    pub multicast_scouting: Option<bool>,
+}
+
+/// A free TCP endpoint on loopback for a session of our own to listen on.
+pub fn free_loopback_endpoint() -> Result<String> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map_err(|e| Error::BusConfig(format!("no free loopback port: {e}")))?
+        .port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
 impl BusArgs {
+    /// These flags over a run config's `[bus]`: each flag given wins, the
+    /// section fills in the rest.
+    pub fn over(&self, section: &BusConfig) -> Self {
+        let pick = |flag: &Vec<String>, conf: &Vec<String>| if flag.is_empty() { conf.clone() } else { flag.clone() };
+        Self {
+            mode: self.mode.or(section.mode),
+            connect: pick(&self.connect, &section.connect),
+            listen: pick(&self.listen, &section.listen),
+            zenoh_config: self.zenoh_config.clone().or_else(|| section.zenoh_config.clone()),
+            no_multicast_scouting: self.no_multicast_scouting || section.multicast_scouting == Some(false),
+        }
+    }
+
+    /// The flags that give a child process this bus (what `segdoom train`
+    /// passes to the roles it starts).
+    pub fn to_flags(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        if let Some(m) = self.mode {
+            out.extend(["--mode".to_string(), m.as_str().to_string()]);
+        }
+        for c in &self.connect {
+            out.extend(["--connect".to_string(), c.clone()]);
+        }
+        for l in &self.listen {
+            out.extend(["--listen".to_string(), l.clone()]);
+        }
+        if let Some(z) = &self.zenoh_config {
+            out.extend(["--zenoh-config".to_string(), z.display().to_string()]);
+        }
+        if self.no_multicast_scouting {
+            out.push("--no-multicast-scouting".to_string());
+        }
+        out
+    }
+
     /// Args for a peer on loopback that only talks to the given endpoints:
     /// what tests and `segdoom train` use.
     pub fn loopback(listen: Vec<String>, connect: Vec<String>) -> Self {
@@ -84,6 +146,28 @@ impl BusArgs {
         let config = self.zenoh_config()?;
         zenoh::open(config).await.map_err(|e| Error::Open(e.to_string()))
     }
+
+    /// Opens a session, trying again every second for up to `patience` while
+    /// it fails: a role started before its router waits for it instead of
+    /// exiting (a client's first connection failing is fatal to zenoh).
+    pub async fn open_patiently(&self, patience: std::time::Duration) -> Result<zenoh::Session> {
+        let deadline = tokio::time::Instant::now() + patience;
+        let mut said = false;
+        loop {
+            match self.open().await {
+                Ok(s) => return Ok(s),
+                Err(e @ Error::BusConfig(_)) => return Err(e),
+                Err(e) if tokio::time::Instant::now() >= deadline => return Err(e),
+                Err(e) => {
+                    if !said {
+                        tracing::warn!(connect = ?self.connect, "cannot reach the bus yet, trying again for {} s: {e}", patience.as_secs());
+                        said = true;
+                    }
+                    tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                }
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -95,6 +179,25 @@ mod tests {
         let args = BusArgs { connect: vec!["not an endpoint".into()], ..BusArgs::default() };
         let err = args.zenoh_config().expect_err("bad endpoint");
         assert!(err.to_string().contains("connect/endpoints"), "{err}");
+    }
+
+    #[test]
+    fn flags_win_over_the_run_config() {
+        let section = BusConfig {
+            mode: Some(Mode::Client),
+            connect: vec!["tcp/10.0.0.5:7447".into()],
+            multicast_scouting: Some(false),
+            ..BusConfig::default()
+        };
+        let flags = BusArgs { connect: vec!["tcp/127.0.0.1:1".into()], ..BusArgs::default() };
+        let merged = flags.over(&section);
+        assert_eq!(merged.mode, Some(Mode::Client));
+        assert_eq!(merged.connect, vec!["tcp/127.0.0.1:1".to_string()]);
+        assert!(merged.no_multicast_scouting);
+        assert_eq!(
+            merged.to_flags(),
+            ["--mode", "client", "--connect", "tcp/127.0.0.1:1", "--no-multicast-scouting"].map(String::from)
+        );
     }
 
     #[test]

@@ -10,6 +10,9 @@
 //!   from validated [`keys::RunId`] and [`keys::ComponentId`] newtypes.
 //! - [`classes`]: the 13 semantic classes, the status-bar rows, per-class IoU.
 //! - [`config`]: `deny_unknown_fields` TOML loading with errors naming the file.
+//! - [`maps`]: config paths: `maps:NAME`, relative to the config file, the
+//!   maps directory (`--maps-dir`, `SEGDOOM_MAPS`, the checkout's).
+//! - [`presence`]: liveliness tokens (one process per id) and served stats.
 //! - [`shutdown`]: one signal that reaches every task and thread.
 //! - [`telemetry`]: the one tracing initialiser.
 
@@ -22,6 +25,8 @@ pub mod bus;
 pub mod classes;
 pub mod config;
 pub mod keys;
+pub mod maps;
+pub mod presence;
 pub mod shutdown;
 pub mod telemetry;
 
@@ -39,6 +44,19 @@ pub enum Error {
     /// A bus setting zenoh did not accept.
     #[error("bus configuration: {0}")]
     BusConfig(String),
+    /// A bus operation failed.
+    #[error("bus: {0}")]
+    Bus(String),
+    /// Another live process holds this role's id.
+    #[error("another {kind} with id {id:?} is live on run {run:?}: give this one another id (--id), or stop the other")]
+    Duplicate {
+        /// The role kind.
+        kind: &'static str,
+        /// The id.
+        id: String,
+        /// The run.
+        run: String,
+    },
     /// The zenoh session could not be opened.
     #[error("cannot open the zenoh session: {0}")]
     Open(String),

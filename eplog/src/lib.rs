@@ -8,7 +8,8 @@
 //! # Layout
 //! - [`topics`]: which message type each key carries.
 //! - [`write`]: the MCAP writer (chunking, flushing, rotation, metadata,
-//!   image channels); [`recorder`]: the bus service around it.
+//!   image channels); [`recorder`]: the bus service around it;
+//!   [`replay`]: a recording back onto the bus.
 //! - [`read`]: reading files back, up to the last complete chunk of a
 //!   truncated one, with errors that name the file.
 //! - [`stats`]: per-episode behaviour statistics from capture frames.
@@ -25,6 +26,7 @@ pub mod heatmap;
 pub mod palette;
 pub mod read;
 pub mod recorder;
+pub mod replay;
 pub mod stats;
 pub mod topics;
 pub mod video;

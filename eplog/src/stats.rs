@@ -69,6 +69,17 @@ struct Acc {
     ended: bool,
 }
 
+/// The statistics of every episode captured in `logs`.
+pub fn of_logs(logs: &[crate::read::LogFile]) -> crate::Result<Vec<EpisodeStats>> {
+    let mut frames = Vec::new();
+    for l in logs {
+        for m in l.of_type("segdoom.v1.CaptureFrame") {
+            frames.push(m.decode::<CaptureFrame>()?);
+        }
+    }
+    Ok(episodes(frames))
+}
+
 /// Episodes in order of (actor, env, episode).
 pub fn episodes(frames: impl IntoIterator<Item = CaptureFrame>) -> Vec<EpisodeStats> {
     let mut acc: BTreeMap<(String, u32, u64), Acc> = BTreeMap::new();

@@ -1,16 +1,14 @@
 //! Which `segdoom.v1` message each key expression carries (the key map of
 //! `segdoom-common::keys`), so the recorder can name a schema per channel.
 
+use segdoom_common::keys;
+
 /// The fully qualified message type published on `key`
 /// (`segdoom/<run>/<kind>/...`), or `None` for keys that carry no message a
 /// log keeps (liveliness tokens, queries).
 pub fn message_type(key: &str) -> Option<&'static str> {
-    let mut parts = key.split('/');
-    if parts.next()? != "segdoom" {
-        return None;
-    }
-    let _run = parts.next()?;
-    match (parts.next()?, parts.next()) {
+    let k = keys::parse(key)?;
+    match (k.topic, k.rest) {
         ("rollout", Some(_)) => Some("segdoom.v1.RolloutChunk"),
         ("weights", None) => Some("segdoom.v1.PolicyWeights"),
         ("episode", Some(_)) => Some("segdoom.v1.EpisodeSummary"),
@@ -22,7 +20,7 @@ pub fn message_type(key: &str) -> Option<&'static str> {
 
 /// The run id of a segdoom key.
 pub fn run_of(key: &str) -> Option<&str> {
-    key.strip_prefix("segdoom/")?.split('/').next()
+    keys::parse(key).map(|k| k.run)
 }
 
 /// Topics of the Foxglove image channels beside a capture channel.

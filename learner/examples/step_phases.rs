@@ -11,9 +11,9 @@
 
 use std::time::Instant;
 
-use segdoom_learner::adam::{Adam, grad_norm_scale};
 use segdoom_learner::ppo::{Minibatch, PpoConfig, losses, trainable};
 use segdoom_policy::{NetworkSpec, Policy, Precision, Representation};
+use segdoom_torchkit::adam::{Adam, grad_norm_scale};
 use tch::{Device, Kind, Tensor};
 
 const WARMUP: usize = 3;

@@ -10,8 +10,8 @@ use tch::{Device, Tensor};
 
 use segdoom_policy::Policy;
 
-use crate::adam::Adam;
 use crate::{Error, Result};
+use segdoom_torchkit::adam::Adam;
 
 /// The counters a resumed run continues from.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]

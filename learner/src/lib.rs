@@ -6,20 +6,18 @@
 //! - [`buffer`]: rollouts kept in their wire encoding, decoded per minibatch.
 //! - [`gae`]: advantages per actor-environment stream, SB3's way.
 //! - [`ppo`]: the losses and one gradient step; [`update`]: the epochs.
-//! - [`adam`]: Adam on tensors, with saveable moments.
-//! - [`checkpoint`], [`metrics`] (CSV), [`tb`] (TensorBoard event files).
+//! - [`checkpoint`], [`metrics`] (CSV and TensorBoard; Adam and the event
+//!   writer come from `segdoom-torchkit`).
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
-pub mod adam;
 pub mod buffer;
 pub mod checkpoint;
 pub mod gae;
 pub mod metrics;
 pub mod ppo;
 pub mod service;
-pub mod tb;
 pub mod update;
 
 /// Errors of the learner.
@@ -40,6 +38,9 @@ pub enum Error {
     /// The bus failed.
     #[error("bus: {0}")]
     Bus(String),
+    /// The optimizer's saved state.
+    #[error("checkpoint: {0}")]
+    Optimizer(#[from] segdoom_torchkit::Error),
     /// libtorch failed.
     #[error(transparent)]
     Torch(#[from] tch::TchError),

@@ -8,9 +8,45 @@ use std::path::Path;
 
 use segdoom_proto::v1::EpisodeSummary;
 
-use crate::service::Progress;
-use crate::tb::EventWriter;
+use segdoom_torchkit::tb::EventWriter;
+
+use crate::buffer::Memory;
+use crate::update::UpdateStats;
 use crate::{Error, Result};
+
+/// What the learner reports after each update (and returns at the end).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Progress {
+    /// Policy version now published.
+    pub version: u64,
+    /// Environment steps trained on.
+    pub steps: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// Mean return of the last 100 episodes.
+    pub ep_rew_mean: Option<f64>,
+    /// Episodes seen.
+    pub episodes: u64,
+    /// Samples dropped (stale versions, sequence gaps, malformed chunks).
+    pub dropped_samples: u64,
+    /// Mean versions between the acting policy and the updated one, last update.
+    pub policy_lag: f64,
+    /// The last update's buffer memory.
+    pub memory: Memory,
+    /// The last update's stats.
+    pub last_update: UpdateStats,
+}
+
+/// Means over the last 100 episodes.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EpisodeMeans {
+    /// Mean return.
+    pub reward: Option<f64>,
+    /// Mean length.
+    pub length: Option<f64>,
+    /// Mean frags.
+    pub frags: Option<f64>,
+}
 
 /// The metric columns, in CSV order.
 pub const COLUMNS: [&str; 20] = [
@@ -134,7 +170,7 @@ impl Metrics {
     }
 
     /// Records one update.
-    pub fn record(&mut self, p: &Progress, window: &super::service::EpisodeMeans, fps: f64) -> Result<()> {
+    pub fn record(&mut self, p: &Progress, window: &EpisodeMeans, fps: f64) -> Result<()> {
         let u = &p.last_update;
         let m = &p.memory;
         let opt = |v: Option<f64>| v.unwrap_or(f64::NAN);

@@ -11,7 +11,7 @@ use segdoom_policy::Policy;
 use segdoom_policy::net::{entropy, log_prob};
 
 use crate::Result;
-use crate::adam::{Adam, grad_norm_scale};
+use segdoom_torchkit::adam::{Adam, grad_norm_scale};
 
 /// PPO hyperparameters. Defaults are the thesis' (SB3's where the thesis
 /// kept them), DESIGN.md section 5.

@@ -19,20 +19,23 @@ use std::sync::mpsc::{Receiver, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use segdoom_common::keys::{self, ComponentKind, RunId};
+use prost::Message;
+use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
+use segdoom_common::presence::{Latest, Presence};
 use segdoom_common::shutdown::Shutdown;
 use segdoom_policy::{NetworkSpec, Policy, Precision, SplitMix64};
-use segdoom_proto::v1::{EpisodeSummary, RolloutChunk, Step};
+use segdoom_proto::v1::{ComponentStats, EpisodeSummary, RolloutChunk, Step};
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 
-use crate::adam::Adam;
-use crate::buffer::{Carry, Memory, Rollout};
+use crate::buffer::{Carry, Rollout};
 use crate::checkpoint::{self, State};
 use crate::metrics::Metrics;
+pub use crate::metrics::{EpisodeMeans, Progress};
 use crate::ppo::PpoConfig;
-use crate::update::{Decoding, UpdateStats, update};
+use crate::update::{Decoding, update};
 use crate::{Error, Result};
+use segdoom_torchkit::adam::Adam;
 
 /// How actors and the learner take turns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -75,6 +78,46 @@ pub struct LearnerConfig {
     pub precision: Precision,
 }
 
+impl segdoom_common::config::Validate for LearnerConfig {
+    /// The learner's own values; what depends on the actors (the batch
+    /// against the rollout, batch norm) is checked with the run config.
+    fn validate(&self) -> segdoom_common::Result<()> {
+        use segdoom_common::Error::ConfigValue;
+        let p = &self.ppo;
+        for (field, v) in [
+            ("learner.ppo.n_steps", p.n_steps),
+            ("learner.ppo.batch_size", p.batch_size),
+            ("learner.ppo.n_epochs", p.n_epochs),
+        ] {
+            if v == 0 {
+                return Err(ConfigValue { field, message: "must be at least 1".into() });
+            }
+        }
+        let rates = [("learner.ppo.learning_rate", p.learning_rate), ("learner.ppo.clip_range", p.clip_range)];
+        for (field, v) in rates {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ConfigValue { field, message: format!("{v}: must be positive") });
+            }
+        }
+        if !(0.0..=1.0).contains(&p.gamma) || !(0.0..=1.0).contains(&p.gae_lambda) {
+            return Err(ConfigValue {
+                field: "learner.ppo.gamma",
+                message: "gamma and gae_lambda lie in [0, 1]".into(),
+            });
+        }
+        if self.torch_threads == Some(0) {
+            return Err(ConfigValue {
+                field: "learner.torch_threads",
+                message: "must be at least 1 (or left out)".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The learner's component id: one learner per run.
+pub const LEARNER_ID: &str = "learner";
+
 impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
@@ -89,29 +132,6 @@ impl Default for LearnerConfig {
             precision: Precision::F32,
         }
     }
-}
-
-/// What the learner reports after each update (and returns at the end).
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct Progress {
-    /// Policy version now published.
-    pub version: u64,
-    /// Environment steps trained on.
-    pub steps: u64,
-    /// Updates done.
-    pub updates: u64,
-    /// Mean return of the last 100 episodes.
-    pub ep_rew_mean: Option<f64>,
-    /// Episodes seen.
-    pub episodes: u64,
-    /// Samples dropped (stale versions, sequence gaps, malformed chunks).
-    pub dropped_samples: u64,
-    /// Mean versions between the acting policy and the updated one, last update.
-    pub policy_lag: f64,
-    /// The last update's buffer memory.
-    pub memory: Memory,
-    /// The last update's stats.
-    pub last_update: UpdateStats,
 }
 
 fn bus_err(e: impl std::fmt::Display) -> Error {
@@ -161,17 +181,6 @@ impl EpisodeWindow {
             frags: Self::mean(&self.frags),
         }
     }
-}
-
-/// Means over the last 100 episodes.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct EpisodeMeans {
-    /// Mean return.
-    pub reward: Option<f64>,
-    /// Mean length.
-    pub length: Option<f64>,
-    /// Mean frags.
-    pub frags: Option<f64>,
 }
 
 /// What a learner trains and where its files go.
@@ -229,19 +238,11 @@ pub fn run(
         episodes: state.episodes,
         ..Progress::default()
     };
-    let latest: Arc<Mutex<Vec<u8>>> = Arc::new(Mutex::new(Vec::new()));
-    let weights_pub = session.declare_publisher(keys::weights(run).map_err(bus_err)?).wait().map_err(bus_err)?;
-    let serve = latest.clone();
-    let _queryable = session
-        .declare_queryable(keys::weights_latest(run).map_err(bus_err)?)
-        .callback(move |q| {
-            let bytes = serve.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
-            if !bytes.is_empty() {
-                let _ = q.reply(q.key_expr().clone(), bytes).wait();
-            }
-        })
-        .wait()
-        .map_err(bus_err)?;
+    let id = ComponentId::new(LEARNER_ID).map_err(bus_err)?;
+    let presence = Presence::declare(session, run, ComponentKind::Learner, &id).map_err(bus_err)?;
+    let weights =
+        Latest::declare(session, keys::weights(run).map_err(bus_err)?, keys::weights_latest(run).map_err(bus_err)?)
+            .map_err(bus_err)?;
     let (chunk_tx, chunks): (_, Receiver<Vec<u8>>) = channel();
     let _rollouts = session
         .declare_subscriber(keys::rollout_all(run).map_err(bus_err)?)
@@ -265,7 +266,9 @@ pub fn run(
         .declare_subscriber(keys::alive_all(run, ComponentKind::Actor).map_err(bus_err)?)
         .history(true)
         .callback(move |s| {
-            let id = s.key_expr().as_str().rsplit('/').next().unwrap_or_default().to_string();
+            let Some(id) = keys::parse(s.key_expr().as_str()).and_then(|p| p.component().map(String::from)) else {
+                return;
+            };
             let mut set = a.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
             match s.kind() {
                 zenoh::sample::SampleKind::Put => set.insert(id),
@@ -291,15 +294,21 @@ pub fn run(
     };
     let publish = |policy: &Policy, version: u64| -> Result<()> {
         let bytes = policy.to_weights_message(run.as_str(), version).map_err(|e| Error::Config(e.to_string()))?;
-        *latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = bytes.clone();
-        weights_pub.put(bytes).wait().map_err(bus_err)
+        weights.put(bytes).map_err(bus_err)
     };
     publish(&learner.policy, progress.version)?;
     tracing::info!(version = progress.version, "published the initial weights; waiting for rollouts");
     let started = Instant::now();
     let steps_at_start = progress.steps;
     let mut last_wait_log = Instant::now();
+    let mut last_stats: Option<Instant> = None;
+    let mut samples_per_second = 0.0;
     while !shutdown.is_triggered() && progress.steps < config.ppo.total_steps {
+        if last_stats.is_none_or(|t| t.elapsed() >= STATS_INTERVAL) {
+            last_stats = Some(Instant::now());
+            let live = alive.lock().unwrap_or_else(std::sync::PoisonError::into_inner).len();
+            presence.publish_stats(stats_message(&id, &progress, samples_per_second, live)).map_err(bus_err)?;
+        }
         for bytes in episodes.try_iter() {
             if let Ok(e) = segdoom_proto::decode::<EpisodeSummary>(&bytes) {
                 learner.window.push(&e);
@@ -352,15 +361,40 @@ pub fn run(
         progress.ep_rew_mean = means.reward;
         publish(&learner.policy, progress.version)?;
         let fps = (progress.steps - steps_at_start) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        samples_per_second = fps;
         metrics.record(&progress, &means, fps)?;
+        // Every update's progress reaches `segdoom status` and the launcher's bar.
+        last_stats = None;
         on_update(&progress);
         if progress.updates.is_multiple_of(u64::from(config.checkpoint_every.max(1))) {
             learner.save(&adam, &progress)?;
         }
     }
     learner.save(&adam, &progress)?;
+    presence.publish_stats(stats_message(&id, &progress, samples_per_second, 0)).map_err(bus_err)?;
     tracing::info!(version = progress.version, steps = progress.steps, dir = %checkpoint::dir(run_dir).display(), "learner stopped; checkpoint written");
     Ok(progress)
+}
+
+/// How often the learner's stats go out while it waits between updates.
+const STATS_INTERVAL: Duration = Duration::from_secs(2);
+
+/// The learner's `ComponentStats`: what `segdoom status` and `segdoom
+/// train`'s progress bar show.
+fn stats_message(id: &ComponentId, p: &Progress, samples_per_second: f64, live_actors: usize) -> Vec<u8> {
+    let mut values = vec![
+        ("policy_version", p.version as f64),
+        ("updates", p.updates as f64),
+        ("steps", p.steps as f64),
+        ("samples_per_second", samples_per_second),
+        ("episodes", p.episodes as f64),
+        ("dropped_samples", p.dropped_samples as f64),
+        ("live_actors", live_actors as f64),
+    ];
+    if let Some(r) = p.ep_rew_mean {
+        values.push(("ep_rew_mean", r));
+    }
+    ComponentStats::now(id.as_str(), ComponentKind::Learner.as_str(), &values).encode_to_vec()
 }
 
 struct Learner<'a> {
@@ -495,7 +529,6 @@ pub fn default_run_dir(run: &RunId) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use prost::Message;
     use segdoom_proto::v1::EnvSteps;
 
     fn chunk(actor: &str, sequence: u64, versions: &[u64], rollout_end: bool) -> Vec<u8> {

@@ -12,13 +12,14 @@ use std::time::Instant;
 
 use segdoom_common::batches::minibatches;
 use segdoom_policy::{Policy, SplitMix64};
+use segdoom_torchkit::rng::permutation;
 use tch::Device;
 
 use crate::Result;
-use crate::adam::Adam;
 use crate::buffer::Rollout;
 use crate::gae::explained_variance;
 use crate::ppo::{PpoConfig, StepStats, step, trainable};
+use segdoom_torchkit::adam::Adam;
 
 /// What an update did.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -41,17 +42,6 @@ pub struct UpdateStats {
     pub decode_busy_seconds: f64,
     /// Seconds of the whole update.
     pub seconds: f64,
-}
-
-/// Fisher-Yates with our generator (SB3 uses numpy's permutation; with one
-/// minibatch per epoch the order cannot matter, which the SB3 test uses).
-pub fn permutation(n: usize, rng: &mut SplitMix64) -> Vec<usize> {
-    let mut v: Vec<usize> = (0..n).collect();
-    for i in (1..n).rev() {
-        let j = (rng.next_u64() % (i as u64 + 1)) as usize;
-        v.swap(i, j);
-    }
-    v
 }
 
 /// When minibatches are decoded.

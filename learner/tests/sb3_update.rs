@@ -10,12 +10,12 @@ use std::path::Path;
 use std::process::Command;
 
 use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
-use segdoom_learner::adam::Adam;
 use segdoom_learner::buffer::{Carry, Rollout};
 use segdoom_learner::ppo::PpoConfig;
 use segdoom_learner::update::{Decoding, update};
 use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
 use segdoom_proto::v1::Step;
+use segdoom_torchkit::adam::Adam;
 use tch::{Device, Kind, Tensor};
 
 fn unit(rng: &mut SplitMix64) -> f32 {

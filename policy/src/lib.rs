@@ -27,18 +27,10 @@ mod omp;
 pub mod spec;
 pub mod weights;
 
-pub use net::{Policy, PolicyOutput, Precision, SplitMix64};
+pub use net::{Policy, PolicyOutput, Precision};
 pub use spec::{NetworkSpec, Representation};
 
-/// The bits of `x` as bfloat16, rounded to nearest even as torch and
-/// `c10::BFloat16` round (NaN stays a quiet NaN).
-pub fn bf16_bits(x: f32) -> u16 {
-    if x.is_nan() {
-        return 0x7fc0;
-    }
-    let bits = x.to_bits();
-    ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16
-}
+pub use segdoom_torchkit::{SplitMix64, bf16_bits};
 
 /// Errors of the policy crate.
 #[derive(Debug, thiserror::Error)]

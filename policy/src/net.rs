@@ -13,38 +13,14 @@
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 
-use crate::spec::{NetworkSpec, Representation};
+use crate::spec::{NetworkSpec, Representation, conv_out};
 use crate::{Error, Result};
-
-/// Spatial size after the three convolutions, if positive.
-pub(crate) fn conv_out(n: u32) -> Option<u32> {
-    let n = i64::from(n);
-    let a = (n - 5).checked_div(4).filter(|_| n >= 5)? + 1;
-    let b = if a >= 4 { (a - 4) / 2 + 1 } else { return None };
-    let c = b - 2;
-    (c >= 1).then_some(c as u32)
-}
+use segdoom_torchkit::SplitMix64;
 
 /// Draws initial weights from its own seeded generator, so the same seed
 /// gives the same network even while other threads use libtorch's global
 /// generator (tch::manual_seed would race with them).
 pub(crate) struct Seeder(SplitMix64);
-
-/// SplitMix64: a tiny, fast, seedable generator (Steele, Lea and Flood 2014),
-/// for initial weights and seeded scripted agents.
-#[derive(Debug, Clone)]
-pub struct SplitMix64(pub u64);
-
-impl SplitMix64 {
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-}
 
 impl Seeder {
     fn uniform(&mut self) -> f64 {

@@ -5,6 +5,15 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
+/// Spatial size after the three convolutions, if positive.
+pub(crate) fn conv_out(n: u32) -> Option<u32> {
+    let n = i64::from(n);
+    let a = (n - 5).checked_div(4).filter(|_| n >= 5)? + 1;
+    let b = if a >= 4 { (a - 4) / 2 + 1 } else { return None };
+    let c = b - 2;
+    (c >= 1).then_some(c as u32)
+}
+
 /// The input representation (DESIGN.md section 5, "Representations").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -128,7 +137,7 @@ impl NetworkSpec {
             return bad("features must be positive".into());
         }
         // conv1 k5 s4, conv2 k4 s2, conv3 k3 s1 must leave at least 1x1.
-        if crate::net::conv_out(self.height).is_none() || crate::net::conv_out(self.width).is_none() {
+        if conv_out(self.height).is_none() || conv_out(self.width).is_none() {
             return bad(format!(
                 "a {}x{} frame is too small for the CNN (needs at least 33x33)",
                 self.height, self.width

@@ -14,23 +14,7 @@ use tch::{Device, Kind, Tensor};
 
 use crate::{Error, NetworkSpec, Policy, Result};
 
-/// Writes `bytes` to a temporary file beside `path` (`<path>.tmp`) and
-/// renames it over `path`, so a crash never leaves half a file: readers see
-/// the old file or the new one. Every checkpoint and model file goes
-/// through here.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let tmp = temporary_path(path);
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
-}
-
-/// Where [`write_atomic`] (and writers that need a path of their own, such
-/// as libtorch's safetensors writer) put a file before renaming it.
-pub fn temporary_path(path: &Path) -> std::path::PathBuf {
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    tmp.into()
-}
+pub use segdoom_torchkit::fs::{temporary_path, write_atomic};
 
 /// Metadata key of the network spec.
 pub const SPEC_KEY: &str = "segdoom.spec";

@@ -70,6 +70,22 @@ impl std::error::Error for DecodeError {
     }
 }
 
+impl v1::ComponentStats {
+    /// The stats of component `id` (of `kind`: actor, learner, ...) now,
+    /// from named counters and gauges; no latencies.
+    pub fn now(id: &str, kind: &str, values: &[(&str, f64)]) -> Self {
+        Self {
+            component_id: id.to_string(),
+            kind: kind.to_string(),
+            timestamp_ns: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos() as u64),
+            values: values.iter().map(|(k, v)| ((*k).to_string(), *v)).collect(),
+            latencies_ms: Default::default(),
+        }
+    }
+}
+
 /// Decodes `bytes` as `M`, naming the message type in the error.
 pub fn decode<M: prost::Message + Default>(bytes: &[u8]) -> Result<M, DecodeError> {
     M::decode(bytes).map_err(|source| DecodeError { message: std::any::type_name::<M>(), source })

@@ -5,31 +5,38 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
+use segdoom_cluster::args::RunArgs;
+use segdoom_cluster::config::Source;
 use segdoom_common::bus::BusArgs;
+use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
+use segdoom_common::presence::Presence;
 use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
 use segdoom_eplog::read::{LogFile, LogMessage};
-use segdoom_eplog::stats::{self, EpisodeStats};
+use segdoom_eplog::stats;
 use segdoom_eplog::write::{Images, LogWriter, WriterOptions};
-use segdoom_proto::v1::{CaptureFrame, EpisodeSummary};
-use zenoh::Wait;
+use segdoom_proto::v1::CaptureFrame;
 
 /// `segdoom recorder` arguments.
 #[derive(Debug, clap::Args)]
 pub struct RecorderArgs {
-    /// Directory the MCAP files go to (`<run>-NNNN.mcap`).
+    /// Directory the MCAP files go to (`<run>-NNNN.mcap`) [default: the run
+    /// config's `[recorder] out`].
     #[arg(long, value_name = "DIR")]
-    out: PathBuf,
-    /// The run to record (`segdoom/<run>/**`) [default: every run, `segdoom/**`].
-    #[arg(long)]
-    run: Option<String>,
+    out: Option<PathBuf>,
+    /// The run config (its `run`, `[recorder]` and `[bus]`; its text goes
+    /// into each file's metadata), the run to record (`segdoom/<run>/**`;
+    /// without --run, --config or --preset: every run, `segdoom/**`), the bus.
+    #[command(flatten)]
+    run: RunArgs,
     /// Viewer image channels beside each capture channel: all (RGB and
     /// coloured masks), ss (masks only) or none.
     #[arg(long, default_value = "all")]
     images: Images,
     /// Viewer images for every n-th step only (the protobuf channels keep
-    /// every step): 4 lets one recorder keep up with more actors.
-    #[arg(long, default_value_t = 1)]
-    image_every: u32,
+    /// every step): 4 lets one recorder keep up with more actors [default:
+    /// the config's `[recorder] image_every`, or 1].
+    #[arg(long)]
+    image_every: Option<u32>,
     /// Start a new file after this many megabytes of messages.
     #[arg(long, default_value_t = 2048)]
     rotate_mb: u64,
@@ -40,25 +47,31 @@ pub struct RecorderArgs {
     /// killed recorder can lose.
     #[arg(long, default_value_t = 1.0)]
     flush_s: f64,
-    /// The run's config, stored in each file's metadata (with its map).
-    #[arg(long, value_name = "FILE")]
-    config: Option<PathBuf>,
     /// Stop after this many messages [default: run until Ctrl-C].
     #[arg(long)]
     messages: Option<u64>,
-    #[command(flatten)]
-    bus: BusArgs,
+    /// This recorder's id (its liveliness and stats on the run, with --run).
+    #[arg(long, default_value = "recorder")]
+    id: String,
 }
 
 /// Runs the recorder until Ctrl-C/SIGTERM (or `--messages`).
 pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
-    let key = match &args.run {
-        Some(r) => format!("segdoom/{}/**", segdoom_common::keys::RunId::new(r.clone())?),
+    let r = &args.run;
+    let every_run = r.config.is_none() && r.preset.is_none() && r.run.is_none();
+    let loaded = r.load(Source::Defaults, |_| {})?;
+    let section = loaded.config.recorder.clone();
+    let run = (!every_run).then(|| loaded.config.run.clone());
+    let Some(out) = args.out.clone().or(section.out) else {
+        bail!("say where the files go: --out DIR (or `out` in the run config's [recorder])");
+    };
+    let key = match &run {
+        Some(r) => keys::run_all(&RunId::new(r.clone())?)?.to_string(),
         None => "segdoom/**".into(),
     };
     let mut metadata = BTreeMap::new();
-    metadata.insert("run".into(), args.run.clone().unwrap_or_else(|| "*".into()));
-    if let Some(path) = &args.config {
+    metadata.insert("run".into(), run.clone().unwrap_or_else(|| "*".into()));
+    if let Some(path) = &r.config {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
         if let Some(wad) = text.lines().find_map(|l| l.trim().strip_prefix("wad = ")) {
             metadata.insert("map".into(), wad.trim_matches('"').to_string());
@@ -72,22 +85,34 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
         rotate_bytes: Some(args.rotate_mb.max(1) << 20),
         rotate_episodes: args.rotate_episodes,
         images: args.images,
-        image_every: args.image_every,
+        image_every: args.image_every.or(section.image_every).unwrap_or(1),
         metadata,
         ..WriterOptions::default()
     };
-    let prefix = args.run.clone().unwrap_or_else(|| "segdoom".into());
-    let writer = LogWriter::create(&args.out, &prefix, options)?;
+    let prefix = run.clone().unwrap_or_else(|| "segdoom".into());
+    let writer = LogWriter::create(&out, &prefix, options)?;
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let report = runtime.block_on(async {
-        let session = args.bus.open().await?;
+        let session = args.run.bus(&loaded.config).open_patiently(crate::roles_cmd::BUS_PATIENCE).await?;
         let (trigger, shutdown) = Shutdown::new();
         trigger_on_signals(trigger);
         let flush = Duration::from_secs_f64(args.flush_s);
         let max = args.messages;
+        let who = match &run {
+            Some(r) => Some((RunId::new(r.clone())?, ComponentId::new(args.id.clone())?)),
+            None => None,
+        };
         let r = tokio::task::spawn_blocking(move || {
-            let r = segdoom_eplog::recorder::record(&session, &key, writer, &shutdown, flush, max);
-            (r, session)
+            // A recorder of one run is one of its roles: live and with stats.
+            let presence = match &who {
+                Some((run, id)) => match Presence::declare(&session, run, ComponentKind::Recorder, id) {
+                    Ok(p) => Some(p),
+                    Err(e) => return (Err(anyhow::Error::from(e)), session),
+                },
+                None => None,
+            };
+            let r = segdoom_eplog::recorder::record(&session, &key, writer, &shutdown, flush, max, presence.as_ref());
+            (r.map_err(anyhow::Error::from), session)
         })
         .await
         .context("the recorder thread panicked")?;
@@ -242,63 +267,16 @@ fn publish(files: &[PathBuf], speed: f64, bus: &BusArgs) -> anyhow::Result<()> {
     let session = runtime.block_on(bus.open())?;
     let (trigger, shutdown) = Shutdown::new();
     runtime.block_on(async { trigger_on_signals(trigger) });
-    // Give subscribers a moment to find us, as a live publisher would have.
-    std::thread::sleep(Duration::from_millis(500));
-    let t0 = messages[0].log_time;
     let started = Instant::now();
-    let mut publishers = BTreeMap::new();
-    for (i, m) in messages.iter().enumerate() {
-        if shutdown.is_triggered() {
-            break;
-        }
-        if speed > 0.0 {
-            let due = Duration::from_secs_f64(m.log_time.saturating_sub(t0) as f64 / 1e9 / speed);
-            if let Some(wait) = due.checked_sub(started.elapsed()) {
-                std::thread::sleep(wait);
-            }
-        }
-        if !publishers.contains_key(&m.topic) {
-            let p = session
-                .declare_publisher(m.topic.clone())
-                .congestion_control(zenoh::qos::CongestionControl::Block)
-                .wait()
-                .map_err(|e| anyhow::anyhow!("cannot publish on {}: {e}", m.topic))?;
-            publishers.insert(m.topic.clone(), p);
-        }
-        if let Some(p) = publishers.get(&m.topic) {
-            p.put(m.data.clone()).wait().map_err(|e| anyhow::anyhow!("publish {}: {e}", m.topic))?;
-        }
-        if i % 10_000 == 9_999 {
-            tracing::info!(published = i + 1, of = messages.len(), "replaying");
-        }
-    }
-    // Let the last messages leave before the session closes.
-    std::thread::sleep(Duration::from_millis(500));
-    drop(publishers);
+    let sent = segdoom_eplog::replay::publish(&session, &messages, speed, &shutdown);
     let _ = runtime.block_on(async { session.close().await });
-    tracing::info!(messages = messages.len(), seconds = format!("{:.1}", started.elapsed().as_secs_f64()), "replayed");
+    tracing::info!(messages = sent?, seconds = format!("{:.1}", started.elapsed().as_secs_f64()), "replayed");
     Ok(())
-}
-
-/// Episode statistics of a recording, and the actors' own summaries in it.
-pub fn episode_stats(logs: &[LogFile]) -> anyhow::Result<(Vec<EpisodeStats>, Vec<EpisodeSummary>)> {
-    let mut frames = Vec::new();
-    let mut summaries = Vec::new();
-    for l in logs {
-        for m in &l.messages {
-            match m.message_type.as_str() {
-                "segdoom.v1.CaptureFrame" => frames.push(m.decode::<CaptureFrame>()?),
-                "segdoom.v1.EpisodeSummary" => summaries.push(m.decode::<EpisodeSummary>()?),
-                _ => {}
-            }
-        }
-    }
-    Ok((stats::episodes(frames), summaries))
 }
 
 fn print_stats(files: &[PathBuf], json: bool) -> anyhow::Result<()> {
     let logs = read(files)?;
-    let (episodes, _) = episode_stats(&logs)?;
+    let episodes = stats::of_logs(&logs)?;
     if episodes.is_empty() {
         bail!(
             "{}: no capture frames (record with `capture = true` in the actor config)",
@@ -441,34 +419,7 @@ fn dataset(files: &[PathBuf], every: u64, out: &std::path::Path) -> anyhow::Resu
     if every == 0 {
         bail!("--every must be at least 1");
     }
-    let logs = read(files)?;
-    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    let mut metadata = BTreeMap::new();
-    metadata.insert("dataset".into(), "segmentation: CaptureFrame rgb + ss (ground truth)".into());
-    metadata.insert("sources".into(), files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(","));
-    let options = WriterOptions { images: Images::None, rotate_bytes: None, metadata, ..WriterOptions::default() };
-    let tmp = tempfile::tempdir_in(dir)?;
-    let mut writer = LogWriter::create(tmp.path(), "dataset", options)?;
-    let (mut kept, mut seen) = (0u64, 0u64);
-    for l in &logs {
-        for m in l.of_type("segdoom.v1.CaptureFrame") {
-            let f = m.decode::<CaptureFrame>()?;
-            if f.rgb.is_none() || f.ss.is_none() {
-                continue;
-            }
-            seen += 1;
-            if (seen - 1) % every == 0 {
-                writer.write(&m.topic, m.log_time, &m.data)?;
-                kept += 1;
-            }
-        }
-    }
-    if kept == 0 {
-        bail!("no capture frames with RGB and masks in the recording");
-    }
-    let stats = writer.finish()?;
-    let written = stats.files.first().context("no file written")?;
-    std::fs::rename(written, out).with_context(|| format!("cannot write {}", out.display()))?;
+    let (kept, seen) = segdoom_eplog::write::dataset(&read(files)?, files, every, out)?;
     tracing::info!(frames = kept, of = seen, out = %out.display(), "dataset");
     Ok(())
 }

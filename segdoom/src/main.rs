@@ -6,19 +6,13 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-mod actor_cmd;
-mod bench_cmd;
-mod bench_learner;
-mod bench_recorder;
-mod bench_segmenter;
-mod bench_train;
 mod codec_cmd;
-mod eval_cmd;
-mod game_args;
 mod log_cmd;
-mod plot;
+mod roles_cmd;
 mod segmenter_cmd;
 mod train_cmd;
+
+use segdoom_bench as bench;
 
 /// segdoom: reinforcement learning in ViZDoom deathmatches from semantic
 /// segmentation, as a distributed actor-learner system over zenoh.
@@ -46,13 +40,24 @@ enum Command {
     /// Run an actor: k games in parallel threads, one batched policy, rollouts
     /// and episode summaries published on segdoom/<run>/..., weights read from
     /// the bus. Stops at --steps or on Ctrl-C/SIGTERM, closing every engine.
-    Actor(actor_cmd::ActorArgs),
-    /// Train: a PPO learner and N actor processes on loopback zenoh, one progress
-    /// bar; Ctrl-C leaves a resumable checkpoint in the run directory.
+    Actor(roles_cmd::ActorArgs),
+    /// Run the PPO learner of a run: rollouts in, updates, weights out on
+    /// segdoom/<run>/weights; checkpoints and metrics in --run-dir. Ctrl-C
+    /// leaves a resumable checkpoint.
+    Learner(roles_cmd::LearnerArgs),
+    /// Run a zenoh router (every run's roles connect to it as clients);
+    /// `zenohd` works as well. Listens on tcp/127.0.0.1:7447 unless --listen.
+    Router(roles_cmd::RouterArgs),
+    /// Show the live roles of a run (learner, actors, segmenters, recorders)
+    /// with their latest stats; --wait ROLE... waits until they are up.
+    Status(roles_cmd::StatusArgs),
+    /// Train on this machine: the learner and N actors as child processes,
+    /// the same roles a cluster runs, on loopback behind one progress bar;
+    /// Ctrl-C leaves a resumable checkpoint in the run directory.
     Train(train_cmd::TrainArgs),
     /// Evaluate: play N episodes with a run's checkpoint (deterministic, as the
     /// thesis scored agents) or a random policy, and report frags per episode.
-    Eval(eval_cmd::EvalArgs),
+    Eval(train_cmd::EvalArgs),
     /// Record everything a run publishes into MCAP episode logs (zstd chunks,
     /// Foxglove image channels, rotation); Ctrl-C finishes the file.
     Recorder(log_cmd::RecorderArgs),
@@ -73,22 +78,22 @@ enum BenchCommand {
     /// Agent steps/s of the actor (random policy, and the thesis network on each
     /// representation) beside the raw vizdoom Python loop, and bytes on the
     /// wire per agent step.
-    Actor(bench_cmd::ActorBenchArgs),
+    Actor(bench::actor::ActorBenchArgs),
     /// The compressed rollout buffer's memory on real Map 1 play against raw
     /// uint8 and SB3's float32 buffer, and PPO update samples/s against SB3's
     /// PPO.train() on the same samples.
-    Learner(bench_learner::LearnerBenchArgs),
+    Learner(bench::learner::LearnerBenchArgs),
     /// End-to-end env frames/s of `segdoom train` on the thesis SS preset
     /// beside SB3's PPO with 4 SubprocVecEnv ViZDoom envs, same rollout,
     /// batch, epochs and threads.
-    Train(bench_train::TrainBenchArgs),
+    Train(bench::train::TrainBenchArgs),
     /// Bytes per recorded agent step against the thesis' .npz of the same
     /// frames, and recorder messages/s and MB/s against 8 actors' output.
-    Recorder(bench_recorder::RecorderBenchArgs),
+    Recorder(bench::recorder::RecorderBenchArgs),
     /// Segmentation service frames/s at batch 1, 4, 16 and 32 (forward passes
     /// and the dynamic-batching service with that many concurrent clients),
     /// and actor steps/s with served masks against ground-truth SS.
-    Segmenter(bench_segmenter::SegmenterBenchArgs),
+    Segmenter(bench::segmenter::SegmenterBenchArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -97,7 +102,7 @@ enum CodecCommand {
     Record(codec_cmd::RecordArgs),
     /// Bytes per frame and frames/s of every codec, beside the thesis' numpy RLE
     /// and sb3-extra-buffers measured in the same run on the same frames.
-    Bench(codec_cmd::BenchArgs),
+    Bench(bench::codec::BenchArgs),
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
@@ -109,18 +114,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Codec(CodecCommand::Record(args)) => codec_cmd::record(args),
-        Command::Codec(CodecCommand::Bench(args)) => codec_cmd::bench(args),
-        Command::Actor(args) => actor_cmd::actor(args),
+        Command::Codec(CodecCommand::Bench(args)) => bench::codec::bench(args),
+        Command::Actor(args) => roles_cmd::actor(args),
+        Command::Learner(args) => roles_cmd::learner(args),
+        Command::Router(args) => roles_cmd::router(args),
+        Command::Status(args) => roles_cmd::status(args),
         Command::Train(args) => train_cmd::train(args),
-        Command::Eval(args) => eval_cmd::eval(args),
+        Command::Eval(args) => train_cmd::eval(args),
         Command::Recorder(args) => log_cmd::recorder(args),
         Command::Replay(args) => log_cmd::replay(args),
         Command::Segmenter(c) => segmenter_cmd::segmenter(c),
-        Command::Bench(BenchCommand::Actor(args)) => bench_cmd::actor(args),
-        Command::Bench(BenchCommand::Learner(args)) => bench_learner::learner(args),
-        Command::Bench(BenchCommand::Train(args)) => bench_train::train(args),
-        Command::Bench(BenchCommand::Recorder(args)) => bench_recorder::recorder(args),
-        Command::Bench(BenchCommand::Segmenter(args)) => bench_segmenter::segmenter(args),
+        Command::Bench(BenchCommand::Actor(args)) => bench::actor::actor(args),
+        Command::Bench(BenchCommand::Learner(args)) => bench::learner::learner(args),
+        Command::Bench(BenchCommand::Train(args)) => bench::train::train(args),
+        Command::Bench(BenchCommand::Recorder(args)) => bench::recorder::recorder(args),
+        Command::Bench(BenchCommand::Segmenter(args)) => bench::segmenter::segmenter(args),
     }
 }
 

@@ -6,7 +6,9 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
-use segdoom_common::bus::BusArgs;
+use segdoom_bench::DeviceArgs;
+use segdoom_cluster::args::RunArgs;
+use segdoom_cluster::config::Source;
 use segdoom_common::keys::{ComponentId, RunId};
 use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
 use segdoom_segmenter::data::Dataset;
@@ -32,27 +34,6 @@ pub enum SegmenterCommand {
     Serve(ServeArgs),
 }
 
-/// Where tch runs.
-#[derive(Debug, clap::Args)]
-pub struct DeviceArgs {
-    /// cpu, cuda, cuda:N or auto.
-    #[arg(long, default_value = "auto")]
-    device: String,
-    /// libtorch CPU threads [default: libtorch's].
-    #[arg(long)]
-    threads: Option<i32>,
-}
-
-impl DeviceArgs {
-    /// Sets the thread count and resolves the device (a missing GPU is an error).
-    pub fn apply(&self) -> anyhow::Result<tch::Device> {
-        if let Some(n) = self.threads {
-            tch::set_num_threads(n.max(1));
-        }
-        Ok(segdoom_policy::parse_device(&self.device)?)
-    }
-}
-
 /// Where a model comes from.
 #[derive(Debug, clap::Args)]
 pub struct ModelArgs {
@@ -60,8 +41,9 @@ pub struct ModelArgs {
     /// (or the run directory itself: its `best.safetensors`, else its
     /// `model.safetensors`), or a torchvision export
     /// (python/segmenter/export_torchvision.py) with --backbone.
+    /// (`segmenter serve` also takes it from the run config's `[segmenter]`.)
     #[arg(long, value_name = "FILE|DIR")]
-    model: PathBuf,
+    model: Option<PathBuf>,
     /// The backbone of a torchvision export (segdoom files carry theirs).
     #[arg(long, value_enum)]
     backbone: Option<Backbone>,
@@ -75,12 +57,17 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    fn load(&self) -> anyhow::Result<Segmenter> {
+    /// Loads `--model`, else `fallback` (the run config's), in bfloat16 with
+    /// `--bf16` or `bf16`.
+    fn load(&self, fallback: Option<&std::path::Path>, bf16: bool) -> anyhow::Result<Segmenter> {
+        let Some(given) = self.model.as_deref().or(fallback) else {
+            bail!("say which model: --model FILE|DIR (or `model` in the run config's [segmenter])");
+        };
         let device = self.device.apply()?;
-        let path = if self.model.is_dir() { self.model.join("best.safetensors") } else { self.model.clone() };
-        let path = if path.exists() || !self.model.is_dir() { path } else { self.model.join("model.safetensors") };
+        let path = if given.is_dir() { given.join("best.safetensors") } else { given.to_path_buf() };
+        let path = if path.exists() || !given.is_dir() { path } else { given.join("model.safetensors") };
         let mut model = Segmenter::load(&path, self.backbone.map(ModelSpec::new), device)?;
-        if self.bf16 {
+        if self.bf16 || bf16 {
             model.use_bf16();
         }
         Ok(model)
@@ -275,7 +262,7 @@ pub struct EvalArgs {
 }
 
 fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
-    let model = a.model.load()?;
+    let model = a.model.load(None, false)?;
     let data = open_data(&a.data)?;
     let indices: Vec<usize> = match a.split.as_str() {
         "all" => (0..data.len()).collect(),
@@ -312,18 +299,20 @@ fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
 pub struct ServeArgs {
     #[command(flatten)]
     model: ModelArgs,
-    /// The run whose actors it serves (segdoom/<run>/segment).
-    #[arg(long, default_value = "default")]
-    run: String,
+    /// The run config (its `run` and `[segmenter]`), the run whose actors it
+    /// serves (segdoom/<run>/segment; --run), and the bus.
+    #[command(flatten)]
+    run: RunArgs,
     /// This service's id in stats.
     #[arg(long, default_value = "segmenter")]
     id: String,
-    /// Frames per forward pass at most.
-    #[arg(long, default_value_t = 32)]
-    max_batch: usize,
-    /// Milliseconds a batch waits for more requests after its first.
-    #[arg(long, default_value_t = 5.0)]
-    max_wait_ms: f64,
+    /// Frames per forward pass at most [default: the config's, or 32].
+    #[arg(long)]
+    max_batch: Option<usize>,
+    /// Milliseconds a batch waits for more requests after its first
+    /// [default: the config's, or 5].
+    #[arg(long)]
+    max_wait_ms: Option<f64>,
     /// Seconds between stats (logged, and published on segdoom/<run>/stats/<id>).
     #[arg(long, default_value_t = 10.0)]
     stats_interval_s: f64,
@@ -333,26 +322,29 @@ pub struct ServeArgs {
     /// Print the final report as JSON on exit.
     #[arg(long)]
     json: bool,
-    #[command(flatten)]
-    bus: BusArgs,
 }
 
 fn serve_cmd(a: ServeArgs) -> anyhow::Result<()> {
-    if !(a.max_wait_ms >= 0.0 && a.max_wait_ms <= 10_000.0) {
-        bail!("--max-wait-ms {}: use 0 to 10000", a.max_wait_ms);
+    let loaded = a.run.load(Source::Defaults, |_| {})?;
+    let section = &loaded.config.segmenter;
+    let max_wait_ms = a.max_wait_ms.or(section.max_wait_ms).unwrap_or(5.0);
+    if !(0.0..=10_000.0).contains(&max_wait_ms) {
+        bail!("--max-wait-ms {max_wait_ms}: use 0 to 10000");
     }
-    let model = a.model.load()?;
+    let model = a.model.load(section.model.as_deref(), section.bf16)?;
     let config = ServeConfig {
-        run: RunId::new(a.run.clone())?,
+        run: RunId::new(loaded.config.run.clone())?,
         id: ComponentId::new(a.id.clone())?,
-        max_batch: a.max_batch.max(1),
-        max_wait: Duration::from_secs_f64(a.max_wait_ms / 1e3),
+        max_batch: a.max_batch.or(section.max_batch).unwrap_or(32).max(1),
+        max_wait: Duration::from_secs_f64(max_wait_ms / 1e3),
         stats_interval_s: a.stats_interval_s,
         max_requests: a.max_requests,
     };
     let (runtime, shutdown) = signals()?;
     let _guard = runtime.enter();
-    let session = runtime.block_on(a.bus.open()).context("the bus")?;
+    let session = runtime
+        .block_on(a.run.bus(&loaded.config).open_patiently(crate::roles_cmd::BUS_PATIENCE))
+        .context("the bus")?;
     let report = serve(&session, &model, &config, &shutdown);
     let _ = runtime.block_on(async { session.close().await });
     let report = report?;

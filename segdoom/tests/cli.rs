@@ -175,7 +175,7 @@ fn actor_stops_cleanly_on_sigterm() {
 fn actor_config_errors_name_the_file_and_field() {
     let dir = tempfile::tempdir().expect("tempdir");
     let cfg = dir.path().join("actor.toml");
-    std::fs::write(&cfg, "envs = 2\nchunk_step = 64\n").expect("write");
+    std::fs::write(&cfg, "[actor]\nenvs = 2\nchunk_step = 64\n").expect("write");
     let out = segdoom(&["actor", "--config", cfg.to_str().expect("utf8")], dir.path());
     assert!(!out.status.success());
     let t = text(&out);

@@ -16,7 +16,7 @@ use segdoom_proto::v1::EpisodeSummary;
 use zenoh::Wait;
 
 mod common;
-use common::{bin, free_endpoint, maps, text};
+use common::{bin, free_endpoint, maps, text, wait_for_role};
 
 /// (key, payload) pairs a subscriber saw.
 type Received = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
@@ -29,8 +29,8 @@ const TIMEOUT: u32 = 280;
 fn actor_config(dir: &Path) -> PathBuf {
     let m = maps();
     let body = format!(
-        "run = \"eplog\"\nid = \"cap\"\nenvs = 2\npolicy = \"random\"\ncapture = true\n\n[env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\n\
-         [env.game]\nwad = \"{}\"\nbots_cfg = \"{}\"\nepisode_timeout = {TIMEOUT}\n",
+        "run = \"eplog\"\n[actor]\nid = \"cap\"\nenvs = 2\npolicy = \"random\"\ncapture = true\n\n[actor.env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\n\
+         [actor.env.game]\nwad = \"{}\"\nbots_cfg = \"{}\"\nepisode_timeout = {TIMEOUT}\n",
         m.join("bots_deathmatch_map1.wad").display(),
         m.join("bots.cfg").display()
     );
@@ -50,7 +50,7 @@ fn record(dir: &Path) -> PathBuf {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    wait_for_role(&ep, "eplog", "recorder");
     let out = bin()
         .args(["actor", "--config", config.to_str().unwrap(), "--steps", &STEPS.to_string()])
         .args(["--connect", &ep, "--no-multicast-scouting"])

@@ -17,7 +17,7 @@ use segdoom_proto::v1::{EpisodeSummary, SegmentReply, SegmentRequest};
 use zenoh::Wait;
 
 mod common;
-use common::{bin, free_endpoint, maps, text};
+use common::{bin, free_endpoint, maps, text, wait_for_role};
 
 fn game_section(timeout: u32) -> String {
     let m = maps();
@@ -138,8 +138,8 @@ fn spawn_service(model: &Path, endpoint: &str, run: &str) -> Child {
 
 fn actor_config(dir: &Path, name: &str, run: &str, timeout_s: f64) -> PathBuf {
     let body = format!(
-        "run = \"{run}\"\nid = \"{name}\"\nenvs = 2\npolicy = \"random\"\nmax_restarts = 1\n\n[env]\nkind = \"doom\"\n\
-         representation = \"ss\"\nss_source = \"model\"\nsegment_timeout_s = {timeout_s}\n\n[env.game]\n{}",
+        "run = \"{run}\"\n[actor]\nid = \"{name}\"\nenvs = 2\npolicy = \"random\"\nmax_restarts = 1\n\n[actor.env]\nkind = \"doom\"\n\
+         representation = \"ss\"\nss_source = \"model\"\nsegment_timeout_s = {timeout_s}\n\n[actor.env.game]\n{}",
         game_section(120)
     );
     let path = dir.join(format!("{name}.toml"));
@@ -177,7 +177,7 @@ fn the_service_answers_real_actors_and_batches_them() {
     let ep = free_endpoint();
     let run = "segserve";
     let service = spawn_service(&model, &ep, run);
-    std::thread::sleep(Duration::from_millis(2500));
+    wait_for_role(&ep, run, "segmenter");
 
     let mut config = zenoh::Config::default();
     config.insert_json5("mode", "\"peer\"").unwrap();

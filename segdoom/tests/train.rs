@@ -102,8 +102,15 @@ fn resume_continues_and_bad_configs_stop_at_start() {
     let steps: Vec<f64> = metrics(&run_dir)["time/total_timesteps"].iter().map(|v| v.unwrap()).collect();
     assert_eq!(steps.len(), 16);
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "the resumed run counts on: {steps:?}");
-    let out = segdoom(&["train", "--run-dir", dir.path().join("none").to_str().unwrap(), "--resume"], dir.path());
+    let none = dir.path().join("none");
+    let out = segdoom(&["train", "--preset", "cartpole", "--run-dir", none.to_str().unwrap(), "--resume"], dir.path());
     assert!(!out.status.success() && text(&out).contains("no checkpoint"), "{}", text(&out));
+    // The ViZDoom presets read their maps from the maps directory, whatever
+    // the working directory, and say how to point at them.
+    let out = segdoom(&["train", "--maps-dir", "/nonexistent/maps", "--run-dir", none.to_str().unwrap()], dir.path());
+    let t = text(&out);
+    assert!(!out.status.success() && t.contains("/nonexistent/maps/bots_deathmatch_map1.wad"), "{t}");
+    assert!(!none.join("checkpoint").exists());
 
     let maps = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom");
     let wad = maps.join("bots_deathmatch_map1.wad");
@@ -111,6 +118,7 @@ fn resume_continues_and_bad_configs_stop_at_start() {
         ("[learner.ppo]\nn_steps = 8\nbatch_size = 64", "batch_size"),
         ("[learner.ppo]\nbatch_size = 1", "batch norm needs at least 2"),
         ("actorz = 2", "actorz"),
+        ("actors = 2", "[train]"),
         ("[actor.env]\nkind = \"doom\"\nrepresentation = \"ss_stack\"\nstack = 0", "stack"),
         ("[actor.env]\nkind = \"doom\"\n[actor.env.game]\nwad = \"/nonexistent/map.wad\"", "/nonexistent/map.wad"),
         (

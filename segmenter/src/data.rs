@@ -209,7 +209,7 @@ fn show(files: &[PathBuf]) -> String {
 /// Shuffles `items` in place with the learner's seeded permutation (so one
 /// Fisher-Yates serves both).
 pub fn shuffle<T: Clone>(items: &mut Vec<T>, seed: u64) {
-    let order = segdoom_learner::update::permutation(items.len(), &mut segdoom_policy::SplitMix64(seed));
+    let order = segdoom_torchkit::rng::permutation(items.len(), &mut segdoom_policy::SplitMix64(seed));
     *items = order.into_iter().map(|k| items[k].clone()).collect();
 }
 

@@ -20,7 +20,8 @@ use tch::{Kind, Tensor};
 use zenoh::Wait;
 
 use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
-use segdoom_common::keys::{self, ComponentId, RunId};
+use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
+use segdoom_common::presence::Presence;
 use segdoom_common::shutdown::Shutdown;
 use segdoom_proto::v1::{ComponentStats, EncodedFrame, Percentiles, SegmentReply, SegmentRequest};
 
@@ -167,6 +168,8 @@ pub fn serve(
     let depth = Arc::new(AtomicUsize::new(0));
     let errors = Arc::new(AtomicUsize::new(0));
     let key = keys::segment(&config.run).map_err(bus)?;
+    // Liveliness first: a second service with this id is refused before it serves.
+    let stats_pub = Presence::declare(session, &config.run, ComponentKind::Segmenter, &config.id).map_err(bus)?;
     let (queue, failed) = (depth.clone(), errors.clone());
     let queryable = session
         .declare_queryable(key.clone())
@@ -198,8 +201,6 @@ pub fn serve(
         })
         .wait()
         .map_err(bus)?;
-    let stats_pub =
-        session.declare_publisher(keys::stats(&config.run, &config.id).map_err(bus)?).wait().map_err(bus)?;
     tracing::info!(key = %key, backbone = ?model.spec().backbone, device = ?model.device(), max_batch = config.max_batch,
         max_wait_ms = config.max_wait.as_secs_f64() * 1e3, "segmentation service ready");
     let started = Instant::now();
@@ -315,7 +316,7 @@ fn answer(
 }
 
 fn publish_stats(
-    publisher: &zenoh::pubsub::Publisher<'_>,
+    publisher: &Presence,
     config: &ServeConfig,
     r: &ServeReport,
     window_ms: &[f64],
@@ -335,15 +336,10 @@ fn publish_stats(
         ("frames_per_second", r.frames as f64 / secs),
     ];
     let stats = ComponentStats {
-        component_id: config.id.as_str().to_string(),
-        kind: "segmenter".into(),
-        timestamp_ns: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as u64),
-        values: values.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
         latencies_ms: [("request".to_string(), Percentiles { p50: l.p50, p90: l.p90, p99: l.p99, max: l.max })].into(),
+        ..ComponentStats::now(config.id.as_str(), ComponentKind::Segmenter.as_str(), &values)
     };
-    if let Err(e) = publisher.put(stats.encode_to_vec()).wait() {
+    if let Err(e) = publisher.publish_stats(stats.encode_to_vec()) {
         tracing::debug!("cannot publish stats: {e}");
     }
     tracing::info!(

@@ -20,8 +20,8 @@ use tch::{Device, Kind, Reduction, Tensor};
 use segdoom_common::batches::minibatches;
 use segdoom_common::classes::{CLASS_NAMES, Confusion};
 use segdoom_common::shutdown::Shutdown;
-use segdoom_learner::adam::Adam;
-use segdoom_learner::tb::EventWriter;
+use segdoom_torchkit::adam::Adam;
+use segdoom_torchkit::tb::EventWriter;
 
 use crate::data::{Dataset, shuffle};
 use crate::model::{ModelSpec, Segmenter};

@@ -33,7 +33,12 @@ fn sessions() -> (zenoh::Session, zenoh::Session) {
     let ep = format!("tcp/127.0.0.1:{port}");
     let test = zenoh::open(BusArgs::loopback(vec![ep.clone()], vec![]).zenoh_config().unwrap()).wait().unwrap();
     let actor = zenoh::open(BusArgs::loopback(vec![], vec![ep]).zenoh_config().unwrap()).wait().unwrap();
-    std::thread::sleep(Duration::from_millis(500));
+    // Connected once each sees the other (not after a guessed pause).
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while test.info().peers_zid().wait().next().is_none() || actor.info().peers_zid().wait().next().is_none() {
+        assert!(std::time::Instant::now() < deadline, "the two loopback peers never connected");
+        std::thread::sleep(Duration::from_millis(10));
+    }
     (actor, test)
 }
 

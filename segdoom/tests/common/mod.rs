@@ -24,6 +24,17 @@ pub fn free_endpoint() -> String {
     format!("tcp/127.0.0.1:{port}")
 }
 
+/// Waits (up to 60 s) until a role of `kind` is live on `run`, reached as a
+/// peer through `endpoint`: what `segdoom status --wait` is for.
+pub fn wait_for_role(endpoint: &str, run: &str, kind: &str) {
+    let out = bin()
+        .args(["status", "--run", run, "--mode", "peer", "--connect", endpoint, "--no-multicast-scouting"])
+        .args(["--wait", kind, "--timeout", "60"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "no {kind} came up on run {run}: {}", text(&out));
+}
+
 /// The thesis maps beside the checkout.
 pub fn maps() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/maps/segdoom").canonicalize().unwrap()

@@ -10,7 +10,7 @@
 //! 3. The actor: agent steps/s with `ss_source = "model"` against ground-truth
 //!    SS on the same game, with the thesis' ~4 steps/s per env as the anchor.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -56,7 +56,7 @@ pub struct SegmenterBenchArgs {
     #[command(flatten)]
     game: crate::game_args::GameArgs,
     #[command(flatten)]
-    device: crate::segmenter_cmd::DeviceArgs,
+    device: crate::DeviceArgs,
     /// Compute in bfloat16 (every row: forward, service and actor).
     #[arg(long)]
     bf16: bool,
@@ -134,7 +134,7 @@ fn service_row(
     max_batch: usize,
     requests_each: usize,
 ) -> anyhow::Result<ServeReport> {
-    let ep = crate::train_cmd::loopback_endpoint()?;
+    let ep = segdoom_common::bus::free_loopback_endpoint()?;
     let server = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
     let client = open(BusArgs::loopback(vec![], vec![ep]))?;
     let run = RunId::new("bench-segmenter")?;
@@ -191,11 +191,11 @@ fn service_row(
 /// An actor's steps/s with masks from `source` (the service runs in a thread
 /// on the same bus when it is the model).
 fn actor_row(args: &SegmenterBenchArgs, model: &Segmenter, source: SsSource) -> anyhow::Result<ActorRow> {
-    let ep = crate::train_cmd::loopback_endpoint()?;
+    let ep = segdoom_common::bus::free_loopback_endpoint()?;
     let server = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
     let actor_session = open(BusArgs::loopback(vec![], vec![ep]))?;
-    let maps = Path::new(crate::bench_cmd::THESIS_MAP1);
-    let game = args.game.config(maps.is_file().then(|| maps.to_path_buf()));
+    let maps = crate::thesis_map1();
+    let game = args.game.config(maps.is_file().then_some(maps));
     let run = "bench-seg-actor";
     let config = ActorConfig {
         run: run.into(),

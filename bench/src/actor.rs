@@ -3,7 +3,6 @@
 //! the bytes each agent step costs on the bus per representation.
 
 use std::io::Write;
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -22,10 +21,7 @@ use serde::Serialize;
 use zenoh::Wait;
 
 /// The baseline loop, run by the venv's interpreter.
-const RAW_LOOP: &str = include_str!("../../python/bench/raw_loop.py");
-
-/// Where the thesis maps live beside a checkout.
-pub const THESIS_MAP1: &str = "../shared/maps/segdoom/bots_deathmatch_map1.wad";
+const RAW_LOOP: &str = include_str!("../python/raw_loop.py");
 
 /// `segdoom bench actor` arguments.
 #[derive(Debug, clap::Args)]
@@ -68,12 +64,12 @@ pub(crate) fn median(v: &[f64]) -> f64 {
 }
 
 fn game(args: &ActorBenchArgs) -> anyhow::Result<GameConfig> {
-    let thesis = PathBuf::from(THESIS_MAP1);
+    let thesis = crate::thesis_map1();
     let fallback = if thesis.is_file() {
         Some(thesis)
     } else {
         if args.game.wad.is_none() {
-            tracing::warn!("{THESIS_MAP1} not found: benchmarking vizdoom's bundled map (pass --wad)");
+            tracing::warn!(wad = %thesis.display(), "not found: benchmarking vizdoom's bundled map (pass --wad or --maps-dir)");
         }
         None
     };

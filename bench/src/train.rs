@@ -13,10 +13,10 @@ use anyhow::{Context, bail};
 use segdoom_policy::Precision;
 use serde::Serialize;
 
-use crate::train_cmd::{TrainConfig, load_config};
+use segdoom_cluster::config::{self as run_config, RunConfig as TrainConfig, Source};
 
-const SB3_TRAIN: &str = include_str!("../../python/bench/sb3_train.py");
-const RAW_LOOP: &str = include_str!("../../python/bench/raw_loop.py");
+const SB3_TRAIN: &str = include_str!("../python/sb3_train.py");
+const RAW_LOOP: &str = include_str!("../python/raw_loop.py");
 const PPO_SB3: &str = include_str!("../../python/checks/ppo_sb3.py");
 const POLICY_TORCH: &str = include_str!("../../python/checks/policy_torch.py");
 
@@ -118,9 +118,9 @@ fn num_cpus() -> usize {
 
 /// Runs the benchmark.
 pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
-    let (mut config, _) = load_config(None, Some(&args.preset))?;
+    let mut config = run_config::load(&Source::Preset(args.preset.clone()), None, |_| {})?.config;
     config.learner.ppo.n_steps = args.n_steps;
-    let steps = u64::from(args.n_steps) * u64::from(config.actor.envs) * u64::from(config.actors);
+    let steps = u64::from(args.n_steps) * u64::from(config.actor.envs) * u64::from(config.train.actors);
     config.learner.ppo.total_steps = steps * u64::from(args.rollouts);
     config.run = "bench-train".into();
     config.learner.checkpoint_every = 1000;

@@ -20,7 +20,7 @@ use segdoom_proto::v1::CaptureFrame;
 use serde::Serialize;
 use zenoh::Wait;
 
-const NPZ_SIZE: &str = include_str!("../../python/bench/npz_size.py");
+const NPZ_SIZE: &str = include_str!("../python/npz_size.py");
 
 /// `segdoom bench recorder` arguments.
 #[derive(Debug, clap::Args)]
@@ -69,7 +69,7 @@ fn open(a: BusArgs) -> anyhow::Result<zenoh::Session> {
 /// Captures `steps` per env of random play; returns the frames and the
 /// actor's steps/s while capturing.
 fn capture(args: &RecorderBenchArgs) -> anyhow::Result<(Vec<Vec<u8>>, f64)> {
-    let ep = crate::train_cmd::loopback_endpoint()?;
+    let ep = segdoom_common::bus::free_loopback_endpoint()?;
     let sink = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
     let actor_session = open(BusArgs::loopback(vec![], vec![ep]))?;
     let frames: Arc<Mutex<Vec<Vec<u8>>>> = Arc::default();
@@ -176,7 +176,7 @@ fn throughput(
     (images, image_every): (Images, u32),
     dir: &Path,
 ) -> anyhow::Result<(f64, f64)> {
-    let ep = crate::train_cmd::loopback_endpoint()?;
+    let ep = segdoom_common::bus::free_loopback_endpoint()?;
     let rec_session = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
     let options = WriterOptions { images, image_every, rotate_bytes: None, ..WriterOptions::default() };
     let writer = LogWriter::create(dir, "throughput", options)?;
@@ -193,6 +193,7 @@ fn throughput(
                 &shutdown,
                 Duration::from_secs(1),
                 Some(total),
+                None,
             )
         });
         std::thread::sleep(Duration::from_millis(1000));

@@ -117,8 +117,8 @@ impl Adam {
         let cpu: Vec<(String, Tensor)> =
             self.state().into_iter().map(|(k, t)| (k, t.to_device(tch::Device::Cpu))).collect();
         let refs: Vec<(&str, &Tensor)> = cpu.iter().map(|(k, t)| (k.as_str(), t)).collect();
-        let e = |x: &dyn std::fmt::Display| Error::Checkpoint(format!("{}: {x}", path.display()));
-        let tmp = segdoom_policy::weights::temporary_path(path);
+        let e = |x: &dyn std::fmt::Display| Error::State(format!("{}: {x}", path.display()));
+        let tmp = crate::fs::temporary_path(path);
         Tensor::write_safetensors(&refs, &tmp).map_err(|x| e(&x))?;
         std::fs::rename(&tmp, path).map_err(|x| e(&x))
     }
@@ -128,16 +128,16 @@ impl Adam {
         let (mut m, mut v, mut step) = (BTreeMap::new(), BTreeMap::new(), None);
         for (k, t) in named {
             if k == "step" {
-                step = Some(i64::try_from(&t.to_kind(Kind::Int64)).map_err(|e| Error::Checkpoint(e.to_string()))?);
+                step = Some(i64::try_from(&t.to_kind(Kind::Int64)).map_err(|e| Error::State(e.to_string()))?);
             } else if let Some(name) = k.strip_prefix("exp_avg_sq.") {
                 v.insert(name.to_string(), t.to_device(device));
             } else if let Some(name) = k.strip_prefix("exp_avg.") {
                 m.insert(name.to_string(), t.to_device(device));
             } else {
-                return Err(Error::Checkpoint(format!("unexpected optimizer tensor {k}")));
+                return Err(Error::State(format!("unexpected optimizer tensor {k}")));
             }
         }
-        self.step = step.ok_or_else(|| Error::Checkpoint("optimizer state without a step count".into()))?;
+        self.step = step.ok_or_else(|| Error::State("optimizer state without a step count".into()))?;
         self.exp_avg = m;
         self.exp_avg_sq = v;
         Ok(())
@@ -269,7 +269,7 @@ fn adam_slices<G: GradElem>(p: &mut [f32], g: &[G], m: &mut [f32], v: &mut [f32]
     } else {
         params.zip(low.iter_mut()).for_each(|((((p, &g), m), v), low)| {
             one(p, g, m, v);
-            *low = segdoom_policy::bf16_bits(*p);
+            *low = crate::bf16_bits(*p);
         });
     }
 }

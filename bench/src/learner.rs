@@ -4,14 +4,13 @@
 //! epochs and thread count, measured in the same run on the same samples.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{Context, bail};
 
-use crate::bench_cmd::median;
+use crate::actor::median;
 
 use segdoom_actor::acting::PolicyKind;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
@@ -19,11 +18,11 @@ use segdoom_actor::service::ActorConfig;
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, RunId};
 use segdoom_common::shutdown::Shutdown;
-use segdoom_learner::adam::Adam;
 use segdoom_learner::buffer::{Carry, Memory, Rollout};
 use segdoom_learner::ppo::PpoConfig;
 use segdoom_policy::{NetworkSpec, Policy, Precision, Representation, SplitMix64};
 use segdoom_proto::v1::{RolloutChunk, Step};
+use segdoom_torchkit::adam::Adam;
 use serde::Serialize;
 use tch::{Device, Tensor};
 use zenoh::Wait;
@@ -291,7 +290,7 @@ const POLICY_TORCH: &str = include_str!("../../python/checks/policy_torch.py");
 
 /// Runs the benchmark.
 pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
-    let thesis = PathBuf::from(crate::bench_cmd::THESIS_MAP1);
+    let thesis = crate::thesis_map1();
     let game = args.game.config(thesis.is_file().then_some(thesis));
     game.validate()?;
     tracing::info!(envs = args.envs, steps = args.rollout_steps, "collecting an SS rollout of real play");

@@ -1,0 +1,59 @@
+//! The arguments every role, `train` and `eval` share: which run config,
+//! which run, where the maps are, and the bus.
+
+use std::path::PathBuf;
+
+use segdoom_common::bus::BusArgs;
+
+use crate::Result;
+use crate::config::{self, Loaded, RunConfig, Source};
+
+/// `--config/--preset/--run/--maps-dir` and the bus flags.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct RunArgs {
+    /// The run config (TOML: `[actor]`, `[learner]`, `[bus]`, `[train]`...;
+    /// see configs/ and deploy/run.toml).
+    #[arg(long, value_name = "FILE", conflicts_with = "preset")]
+    pub config: Option<PathBuf>,
+    /// A built-in run config instead of --config: quick (Map 1, SS, 600k
+    /// steps, ~35-40 min on 2 cores), cartpole, thesis-rgb, thesis-ss,
+    /// thesis-rgb-ss, thesis-ss4.
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// The run id: every key is segdoom/<run>/... [default: the config's].
+    #[arg(long)]
+    pub run: Option<String>,
+    /// The thesis maps, for `maps:NAME` paths [default: SEGDOOM_MAPS, else
+    /// ../shared/maps/segdoom beside the checkout segdoom was built in].
+    #[arg(long, value_name = "DIR")]
+    pub maps_dir: Option<PathBuf>,
+    /// The bus flags (over the run config's `[bus]`).
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+impl RunArgs {
+    /// Where the config comes from; `default` without --config or --preset.
+    pub fn source(&self, default: Source) -> Source {
+        match (&self.config, &self.preset) {
+            (Some(p), _) => Source::File(p.clone()),
+            (None, Some(name)) => Source::Preset(name.clone()),
+            (None, None) => default,
+        }
+    }
+
+    /// Loads the run config with `--run` and then `edit` applied.
+    pub fn load(&self, default: Source, edit: impl FnOnce(&mut RunConfig)) -> Result<Loaded> {
+        config::load(&self.source(default), self.maps_dir.as_deref(), |c| {
+            if let Some(run) = &self.run {
+                c.run.clone_from(run);
+            }
+            edit(c);
+        })
+    }
+
+    /// The bus: these flags over the run config's `[bus]`.
+    pub fn bus(&self, config: &RunConfig) -> BusArgs {
+        self.bus.over(&config.bus)
+    }
+}

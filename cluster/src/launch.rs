@@ -1,0 +1,345 @@
+//! The local launcher behind `segdoom train`: the same roles a cluster
+//! runs, as child processes `segdoom learner|actor --config run.toml ...` of
+//! this one, on loopback, behind one progress bar.
+//!
+//! The launcher's own session is the router of the run (every child is a
+//! zenoh client of it, as in a cluster); it plays the random-policy baseline
+//! in-process and follows the learner's `ComponentStats` for the bar. Each
+//! child stops when its standard input closes (how the launcher stops them,
+//! and why they stop if it dies); Ctrl-C reaches every child too, and the
+//! learner leaves a checkpoint either way.
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use segdoom_actor::env::EnvConfig;
+use segdoom_common::bus::{BusArgs, Mode, free_loopback_endpoint};
+use segdoom_common::keys::{self, RunId};
+use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
+use segdoom_learner::service::{LEARNER_ID, default_run_dir};
+use segdoom_proto::v1::ComponentStats;
+use zenoh::Wait;
+
+use crate::config::Loaded;
+use crate::eval::{EvalJob, evaluate};
+use crate::{Error, Result};
+
+/// What `segdoom train` was asked for.
+#[derive(Debug, Clone)]
+pub struct TrainJob {
+    /// The run config (with the command line's overrides).
+    pub loaded: Loaded,
+    /// Where checkpoints, metrics and logs go [default: `runs/<run>`].
+    pub run_dir: Option<PathBuf>,
+    /// Continue from the run directory's checkpoint.
+    pub resume: bool,
+    /// The launcher's own bus flags: where its router listens (default: a
+    /// free loopback port) and any router it connects to.
+    pub bus: BusArgs,
+}
+
+/// The learner's last stats, as the launcher saw them.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TrainReport {
+    /// Environment steps trained on.
+    pub steps: u64,
+    /// Updates done.
+    pub updates: u64,
+    /// The policy version last published.
+    pub version: u64,
+    /// Mean return of the last 100 episodes.
+    pub ep_rew_mean: Option<f64>,
+    /// The run directory.
+    pub run_dir: PathBuf,
+}
+
+/// A child role: its stdin is its stop signal.
+struct Role {
+    name: String,
+    child: Child,
+}
+
+impl Role {
+    fn spawn(name: &str, args: &[String], bar: &ProgressBar) -> Result<Self> {
+        let exe = std::env::current_exe().map_err(|source| Error::Io { what: "the segdoom binary".into(), source })?;
+        let mut child = Command::new(exe)
+            .args(args)
+            .arg("--stop-on-stdin-eof")
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|source| Error::Io { what: format!("cannot start the {name} process"), source })?;
+        if let Some(stderr) = child.stderr.take() {
+            let (bar, prefix) = (bar.clone(), name.to_string());
+            std::thread::spawn(move || {
+                for line in std::io::BufReader::new(stderr).lines().map_while(std::result::Result::ok) {
+                    bar.println(format!("{prefix} | {line}"));
+                }
+            });
+        }
+        Ok(Self { name: name.to_string(), child })
+    }
+
+    /// Asks the role to stop: it finishes its step (the learner writes its
+    /// checkpoint) and exits.
+    fn ask_to_stop(&mut self) {
+        drop(self.child.stdin.take());
+    }
+
+    /// Waits up to `limit` for the exit, then kills; true on a clean exit.
+    fn wait(mut self, limit: Duration) -> bool {
+        let deadline = Instant::now() + limit;
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(status)) => {
+                    if !status.success() {
+                        tracing::warn!(role = self.name, %status, "exited with an error");
+                    }
+                    return status.success();
+                }
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                _ => {
+                    tracing::warn!(role = self.name, seconds = limit.as_secs(), "did not stop in time: killing it");
+                    let _ = self.child.kill();
+                    let _ = self.child.wait();
+                    return false;
+                }
+            }
+        }
+    }
+}
+
+/// The endpoint children connect to: the router's first listener, with an
+/// unspecified address (`0.0.0.0`, `[::]`) made loopback.
+fn child_endpoint(listen: &str) -> String {
+    listen.replacen("/0.0.0.0:", "/127.0.0.1:", 1).replacen("/[::]:", "/[::1]:", 1)
+}
+
+/// Plays `baseline_episodes` random-policy episodes into
+/// `run_dir/baseline-random.csv`, unless an earlier start already did.
+fn random_baseline(job: &Loaded, run_dir: &Path, session: &zenoh::Session, shutdown: &Shutdown) -> Result<()> {
+    let config = &job.config;
+    let path = run_dir.join("baseline-random.csv");
+    let rows = std::fs::read_to_string(&path).map_or(0, |t| t.lines().count().saturating_sub(1));
+    if rows >= config.train.baseline_episodes as usize {
+        return Ok(());
+    }
+    let _ = std::fs::remove_file(&path);
+    tracing::info!(episodes = config.train.baseline_episodes, "playing the random-policy baseline first");
+    let mut actor = config.actor.clone();
+    actor.policy = segdoom_actor::acting::PolicyKind::Random;
+    actor.seed = actor.seed.wrapping_add(1_000_000);
+    let eval = EvalJob {
+        actor,
+        checkpoint: None,
+        episodes: u64::from(config.train.baseline_episodes),
+        out: Some(&path),
+        progress: true,
+        record: None,
+    };
+    let eps = evaluate(&eval, session, shutdown)?;
+    let frags = eps.iter().map(|e| f64::from(e.frags)).sum::<f64>() / eps.len().max(1) as f64;
+    tracing::info!(episodes = eps.len(), frags_per_episode = format!("{frags:.2}"), csv = %path.display(), "random policy");
+    Ok(())
+}
+
+fn report_of(stats: &ComponentStats, run_dir: &Path) -> TrainReport {
+    let v = |k: &str| stats.values.get(k).copied();
+    TrainReport {
+        steps: v("steps").unwrap_or(0.0) as u64,
+        updates: v("updates").unwrap_or(0.0) as u64,
+        version: v("policy_version").unwrap_or(0.0) as u64,
+        ep_rew_mean: v("ep_rew_mean"),
+        run_dir: run_dir.to_path_buf(),
+    }
+}
+
+/// Checks `--resume` against what `run_dir` holds, creates it, and writes
+/// the portable run config into it as `config.toml`; returns that text.
+pub fn prepare_run_dir(loaded: &Loaded, run_dir: &Path, resume: bool) -> Result<String> {
+    let has_checkpoint = segdoom_learner::checkpoint::dir(run_dir).join("state.json").is_file();
+    match (resume, has_checkpoint) {
+        (false, true) => {
+            return Err(Error::Run(format!(
+                "{} already holds a checkpoint: pass --resume to continue it, or choose another --run-dir",
+                run_dir.display()
+            )));
+        }
+        (true, false) => {
+            return Err(Error::Run(format!("--resume: {} has no checkpoint to continue", run_dir.display())));
+        }
+        _ => {}
+    }
+    std::fs::create_dir_all(run_dir)
+        .map_err(|source| Error::Io { what: format!("cannot create {}", run_dir.display()), source })?;
+    let toml = loaded.portable_toml()?;
+    let path = run_dir.join("config.toml");
+    // Whole or not at all: the roles `train` starts read this file while the
+    // learner writes it again (a truncated file parses as every default).
+    segdoom_torchkit::fs::write_atomic(&path, toml.as_bytes())
+        .map_err(|source| Error::Io { what: format!("cannot write {}", path.display()), source })?;
+    Ok(toml)
+}
+
+/// Runs training to `total_steps` or Ctrl-C, leaving a checkpoint either way.
+pub fn train(job: TrainJob) -> Result<TrainReport> {
+    let config = &job.loaded.config;
+    let run = RunId::new(config.run.clone())?;
+    let run_dir = job.run_dir.clone().unwrap_or_else(|| default_run_dir(&run));
+    // The network must be buildable before anything starts.
+    config.actor.env.spec()?;
+    prepare_run_dir(&job.loaded, &run_dir, job.resume)?;
+    let run_config = run_dir.join("config.toml");
+    tracing::info!(run = %run, dir = %run_dir.display(), actors = config.train.actors, envs = config.actor.envs, "training");
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|source| Error::Io { what: "cannot start the async runtime".into(), source })?;
+    let _guard = runtime.enter();
+    // The launcher is the run's router: every role connects to it as a
+    // client, as roles do to a cluster's router.
+    let listen = if job.bus.listen.is_empty() { vec![free_loopback_endpoint()?] } else { job.bus.listen.clone() };
+    let router = BusArgs {
+        mode: Some(job.bus.mode.unwrap_or(Mode::Router)),
+        listen: listen.clone(),
+        no_multicast_scouting: true,
+        ..job.bus.clone()
+    };
+    let session = runtime.block_on(router.open())?;
+    let child_bus = BusArgs {
+        mode: Some(Mode::Client),
+        connect: vec![child_endpoint(&listen[0])],
+        listen: Vec::new(),
+        zenoh_config: None,
+        no_multicast_scouting: true,
+    };
+    let (trigger, shutdown) = Shutdown::new();
+    runtime.block_on(async { trigger_on_signals(trigger) });
+
+    let total = config.learner.ppo.total_steps;
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps ({per_sec}) {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let doom = matches!(config.actor.env, EnvConfig::Doom(_));
+    if doom && config.train.baseline_episodes > 0 {
+        random_baseline(&job.loaded, &run_dir, &session, &shutdown)?;
+        if shutdown.is_triggered() {
+            return Ok(TrainReport { run_dir, ..TrainReport::default() });
+        }
+    }
+    // The learner's stats drive the bar.
+    let latest: Arc<Mutex<Option<ComponentStats>>> = Arc::default();
+    let learner_key = keys::stats(&run, &keys::ComponentId::new(LEARNER_ID)?)?;
+    let slot = latest.clone();
+    let _stats = session
+        .declare_subscriber(learner_key)
+        .callback(move |s| {
+            if let Ok(st) = segdoom_proto::decode::<ComponentStats>(&s.payload().to_bytes()) {
+                *slot.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(st);
+            }
+        })
+        .wait()
+        .map_err(|e| Error::Run(format!("cannot follow the learner's stats: {e}")))?;
+
+    let mut common: Vec<String> = vec!["--config".into(), run_config.display().to_string()];
+    if let Some(m) = &job.loaded.maps_dir {
+        common.extend(["--maps-dir".into(), m.display().to_string()]);
+    }
+    common.extend(child_bus.to_flags());
+    let mut learner_args: Vec<String> = vec!["learner".into()];
+    learner_args.extend(common.iter().cloned());
+    learner_args.extend(["--run-dir".into(), run_dir.display().to_string()]);
+    if job.resume {
+        learner_args.push("--resume".into());
+    }
+    let mut learner = Role::spawn("learner", &learner_args, &bar)?;
+    let mut actors = Vec::new();
+    for i in 0..config.train.actors {
+        let name = format!("actor-{i}");
+        let mut args: Vec<String> = vec!["actor".into()];
+        args.extend(common.iter().cloned());
+        args.extend(["--id".into(), name.clone()]);
+        match Role::spawn(&name, &args, &bar) {
+            Ok(a) => actors.push(a),
+            Err(e) => {
+                learner.ask_to_stop();
+                learner.wait(Duration::from_secs(60));
+                return Err(e);
+            }
+        }
+    }
+
+    let every = u64::from(config.learner.checkpoint_every.max(1));
+    let mut plotting: Option<Child> = None;
+    let mut last_updates = 0;
+    let mut report = TrainReport { run_dir: run_dir.clone(), ..TrainReport::default() };
+    let mut stopping = false;
+    let learner_ok = loop {
+        if let Some(st) = latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take() {
+            report = report_of(&st, &run_dir);
+            bar.set_position(report.steps);
+            let reward = report.ep_rew_mean.map_or("-".into(), |r| format!("{r:.2}"));
+            bar.set_message(format!("v{} ep_rew_mean {reward}", report.version));
+            // Redraw frags.png now and then, never two at once.
+            let idle = plotting.as_mut().is_none_or(|c| !matches!(c.try_wait(), Ok(None)));
+            if doom && idle && report.updates != last_updates && report.updates.is_multiple_of(every) {
+                plotting = crate::plot::spawn_frags(&run_dir)
+                    .inspect_err(|e| tracing::warn!(error = %e, "cannot draw frags.png"))
+                    .ok();
+            }
+            last_updates = report.updates;
+        }
+        if shutdown.is_triggered() && !stopping {
+            stopping = true;
+            learner.ask_to_stop();
+        }
+        match learner.child.try_wait() {
+            Ok(Some(status)) => break status.success(),
+            Ok(None) => std::thread::sleep(Duration::from_millis(100)),
+            Err(e) => return Err(Error::Io { what: "the learner process".into(), source: e }),
+        }
+    };
+    bar.finish_and_clear();
+    for a in &mut actors {
+        a.ask_to_stop();
+    }
+    for a in actors {
+        a.wait(Duration::from_secs(30));
+    }
+    if let Some(st) = latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take() {
+        report = report_of(&st, &run_dir);
+    }
+    let _ = runtime.block_on(async { session.close().await });
+    if !learner_ok {
+        return Err(Error::Run("the learner failed (its messages are above)".into()));
+    }
+    if doom {
+        match crate::plot::frags(&run_dir) {
+            Ok(path) => tracing::info!(plot = %path.display(), "frags per episode against the random policy"),
+            Err(e) => tracing::warn!(error = %e, "cannot draw frags.png"),
+        }
+    }
+    Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn children_reach_an_unspecified_listener_on_loopback() {
+        assert_eq!(child_endpoint("tcp/0.0.0.0:7447"), "tcp/127.0.0.1:7447");
+        assert_eq!(child_endpoint("tcp/[::]:7447"), "tcp/[::1]:7447");
+        assert_eq!(child_endpoint("tcp/10.1.0.1:7447"), "tcp/10.1.0.1:7447");
+    }
+}
