@@ -78,7 +78,16 @@ impl Role {
             let (bar, prefix) = (bar.clone(), name.to_string());
             std::thread::spawn(move || {
                 for line in std::io::BufReader::new(stderr).lines().map_while(std::result::Result::ok) {
-                    bar.println(format!("{prefix} | {line}"));
+                    // A hidden bar (stderr is no terminal) prints nothing:
+                    // the roles' lines must still reach the log.
+                    if bar.is_hidden() {
+                        #[allow(clippy::print_stderr)]
+                        {
+                            eprintln!("{prefix} | {line}");
+                        }
+                    } else {
+                        bar.println(format!("{prefix} | {line}"));
+                    }
                 }
             });
         }
