@@ -26,7 +26,7 @@ const RAW_LOOP: &str = include_str!("../python/raw_loop.py");
 /// `segdoom bench actor` arguments.
 #[derive(Debug, clap::Args)]
 pub struct ActorBenchArgs {
-    /// The game [default WAD: the thesis Map 1 at ../shared/maps/segdoom if it
+    /// The game [default WAD: the thesis Map 1 in SEGDOOM_MAPS or ../shared/maps/segdoom beside the checkout if it
     /// is there, else vizdoom's bundled multi_deathmatch.wad].
     #[command(flatten)]
     game: crate::game_args::GameArgs,

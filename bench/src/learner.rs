@@ -30,7 +30,7 @@ use zenoh::Wait;
 /// `segdoom bench learner` arguments.
 #[derive(Debug, clap::Args)]
 pub struct LearnerBenchArgs {
-    /// The game [default WAD: the thesis Map 1 at ../shared/maps/segdoom].
+    /// The game [default WAD: the thesis Map 1 in SEGDOOM_MAPS or ../shared/maps/segdoom beside the checkout].
     #[command(flatten)]
     game: crate::game_args::GameArgs,
     /// Environments of the memory rollout (thesis: 4).

@@ -25,7 +25,7 @@ const NPZ_SIZE: &str = include_str!("../python/npz_size.py");
 /// `segdoom bench recorder` arguments.
 #[derive(Debug, clap::Args)]
 pub struct RecorderBenchArgs {
-    /// The game [default WAD: the thesis Map 1 at ../shared/maps/segdoom].
+    /// The game [default WAD: the thesis Map 1 in SEGDOOM_MAPS or ../shared/maps/segdoom beside the checkout].
     #[command(flatten)]
     game: crate::game_args::GameArgs,
     /// Environments of the capturing actor.
@@ -82,8 +82,8 @@ fn capture(args: &RecorderBenchArgs) -> anyhow::Result<(Vec<Vec<u8>>, f64)> {
         .wait()
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     std::thread::sleep(Duration::from_millis(500));
-    let maps = Path::new("../shared/maps/segdoom/bots_deathmatch_map1.wad");
-    let game = args.game.config(maps.is_file().then(|| maps.to_path_buf()));
+    let maps = crate::thesis_map1();
+    let game = args.game.config(maps.is_file().then_some(maps));
     let config = ActorConfig {
         run: "bench-recorder".into(),
         id: Some("cap".into()),

@@ -6,13 +6,13 @@ use std::path::PathBuf;
 use segdoom_common::bus::BusArgs;
 
 use crate::Result;
-use crate::config::{self, Loaded, RunConfig, Source};
+use crate::config::{self, Loaded, Maps, RunConfig, Source};
 
 /// `--config/--preset/--run/--maps-dir` and the bus flags.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct RunArgs {
     /// The run config (TOML: `[actor]`, `[learner]`, `[bus]`, `[train]`...;
-    /// see configs/ and deploy/run.toml).
+    /// see configs/ and deploy/actor-map1.toml).
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     pub config: Option<PathBuf>,
     /// A built-in run config instead of --config: quick (Map 1, SS, 600k
@@ -42,9 +42,10 @@ impl RunArgs {
         }
     }
 
-    /// Loads the run config with `--run` and then `edit` applied.
-    pub fn load(&self, default: Source, edit: impl FnOnce(&mut RunConfig)) -> Result<Loaded> {
-        config::load(&self.source(default), self.maps_dir.as_deref(), |c| {
+    /// Loads the run config with `--run` and then `edit` applied; `maps`
+    /// says whether this role needs the map files.
+    pub fn load(&self, default: Source, maps: Maps, edit: impl FnOnce(&mut RunConfig)) -> Result<Loaded> {
+        config::load_for(&self.source(default), self.maps_dir.as_deref(), maps, |c| {
             if let Some(run) = &self.run {
                 c.run.clone_from(run);
             }

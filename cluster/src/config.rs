@@ -6,7 +6,7 @@
 //! directory, relative paths against the file's own directory. What
 //! `segdoom train` writes into a run directory keeps `maps:` names and makes
 //! every other path absolute, so a run resumes on another machine or in a
-//! container.
+//! container that has the maps.
 
 use std::path::{Path, PathBuf};
 
@@ -132,6 +132,15 @@ impl Validate for RunConfig {
                 message: "1: the image policies' batch norm needs at least 2 samples per minibatch (thesis: 32)".into(),
             });
         }
+        Ok(())
+    }
+}
+
+impl RunConfig {
+    /// What only the launcher can check, knowing how many actors it starts:
+    /// a minibatch no larger than the rollout.
+    pub fn check_rollout(&self) -> segdoom_common::Result<()> {
+        let p = &self.learner.ppo;
         let rollout = u64::from(p.n_steps) * u64::from(self.actor.envs) * u64::from(self.train.actors);
         if u64::from(p.batch_size) > rollout {
             return Err(ConfigValue {
@@ -216,10 +225,31 @@ fn paths_mut(c: &mut RunConfig) -> Vec<&mut PathBuf> {
     out
 }
 
-/// Reads, resolves and validates a run config. `edit` changes the parsed
-/// config (command-line overrides) before anything is checked; `maps_flag`
-/// is `--maps-dir`.
+/// Whether the role loading a config plays the game (actors, evaluation,
+/// the launcher) and so needs its map files, or only reads the run (the
+/// learner, the recorder, the segmentation service: a GPU host without maps).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Maps {
+    /// The WAD and bots file must exist here.
+    Needed,
+    /// Map paths are resolved where they can be, never required.
+    NotNeeded,
+}
+
+/// Reads, resolves and validates a run config for a role that plays.
+/// `edit` changes the parsed config (command-line overrides) before anything
+/// is checked; `maps_flag` is `--maps-dir`.
 pub fn load(source: &Source, maps_flag: Option<&Path>, edit: impl FnOnce(&mut RunConfig)) -> Result<Loaded> {
+    load_for(source, maps_flag, Maps::Needed, edit)
+}
+
+/// [`load`] for a role that may or may not need the map files.
+pub fn load_for(
+    source: &Source,
+    maps_flag: Option<&Path>,
+    maps: Maps,
+    edit: impl FnOnce(&mut RunConfig),
+) -> Result<Loaded> {
     let (text, name, base) = source.read()?;
     if matches!(source, Source::File(_)) && text.trim().is_empty() {
         // Every field has a default, so an empty file would silently be
@@ -241,6 +271,26 @@ pub fn load(source: &Source, maps_flag: Option<&Path>, edit: impl FnOnce(&mut Ru
         *p = maps::portable(p, base.as_deref());
     }
     let mut config = parsed;
+    let game_files = |c: &mut RunConfig| {
+        if let EnvConfig::Doom(d) = &mut c.actor.env {
+            d.game.wad = None;
+            d.game.bots_cfg = None;
+        }
+    };
+    if maps == Maps::NotNeeded {
+        // Checked without the game's files; resolved where the maps are.
+        let mut check = config.clone();
+        game_files(&mut check);
+        check.validate()?;
+        for p in paths_mut(&mut config) {
+            if let Ok(r) = maps::resolve(p, base.as_deref(), maps_dir.as_deref()) {
+                *p = r;
+            }
+        }
+        config.actor.run.clone_from(&config.run);
+        portable.actor.run.clone_from(&portable.run);
+        return Ok(Loaded { config, portable, maps_dir });
+    }
     for p in paths_mut(&mut config) {
         let named = p.clone();
         *p = maps::resolve(p, base.as_deref(), maps_dir.as_deref())?;
@@ -297,6 +347,19 @@ mod tests {
         }
         let err = load(&Source::Preset("nope".into()), None, |_| {}).unwrap_err().to_string();
         assert!(err.contains("quick") && err.contains("cartpole"), "{err}");
+    }
+
+    /// Roles that only read the run load it without the maps; the batch
+    /// check needs the actor count only the launcher knows.
+    #[test]
+    fn the_learner_needs_no_maps_and_actors_no_batch_check() {
+        let nowhere = Path::new("/nonexistent/maps");
+        assert!(load(&Source::Preset("quick".into()), Some(nowhere), |_| {}).is_err());
+        let l = load_for(&Source::Preset("quick".into()), Some(nowhere), Maps::NotNeeded, |_| {}).unwrap();
+        assert!(l.config.actor.env.spec().is_ok(), "the learner still knows its network");
+        let one = load(&Source::Preset("cartpole".into()), None, |c| c.actor.envs = 1).unwrap().config;
+        let err = one.check_rollout().unwrap_err().to_string();
+        assert!(err.contains("batch_size") && err.contains("1 envs"), "{err}");
     }
 
     /// deploy/actor-map1.toml is a run config with only `[actor]`, and its

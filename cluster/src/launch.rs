@@ -157,6 +157,13 @@ fn random_baseline(job: &Loaded, run_dir: &Path, session: &zenoh::Session, shutd
     Ok(())
 }
 
+/// `(steps, updates, version)` of the run directory's checkpoint.
+fn checkpoint_state(run_dir: &Path) -> Option<(u64, u64, u64)> {
+    let text = std::fs::read(segdoom_learner::checkpoint::dir(run_dir).join("state.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_slice(&text).ok()?;
+    Some((v["steps"].as_u64()?, v["updates"].as_u64()?, v["version"].as_u64()?))
+}
+
 fn report_of(stats: &ComponentStats, run_dir: &Path) -> TrainReport {
     let v = |k: &str| stats.values.get(k).copied();
     TrainReport {
@@ -200,8 +207,10 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     let config = &job.loaded.config;
     let run = RunId::new(config.run.clone())?;
     let run_dir = job.run_dir.clone().unwrap_or_else(|| default_run_dir(&run));
-    // The network must be buildable before anything starts.
+    // The network must be buildable, and a minibatch fit in the rollout,
+    // before anything starts.
     config.actor.env.spec()?;
+    config.check_rollout()?;
     prepare_run_dir(&job.loaded, &run_dir, job.resume)?;
     let run_config = run_dir.join("config.toml");
     tracing::info!(run = %run, dir = %run_dir.display(), actors = config.train.actors, envs = config.actor.envs, "training");
@@ -293,6 +302,7 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     let mut last_updates = 0;
     let mut report = TrainReport { run_dir: run_dir.clone(), ..TrainReport::default() };
     let mut stopping = false;
+    let mut actors_died = false;
     let learner_ok = loop {
         if let Some(st) = latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take() {
             report = report_of(&st, &run_dir);
@@ -312,6 +322,15 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
             stopping = true;
             learner.ask_to_stop();
         }
+        // With every actor gone the learner would wait for rollouts forever
+        // (restarting actors is the fault-tolerance work's): stop with a
+        // checkpoint and say so.
+        if !stopping && actors.iter_mut().all(|a| matches!(a.child.try_wait(), Ok(Some(_)))) {
+            tracing::error!("every actor process exited (their messages are above): stopping the learner");
+            stopping = true;
+            actors_died = true;
+            learner.ask_to_stop();
+        }
         match learner.child.try_wait() {
             Ok(Some(status)) => break status.success(),
             Ok(None) => std::thread::sleep(Duration::from_millis(100)),
@@ -328,9 +347,20 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     if let Some(st) = latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take() {
         report = report_of(&st, &run_dir);
     }
+    // The checkpoint is the learner's last word; its final stats may not
+    // have crossed the bus before it closed.
+    if let Some(state) = checkpoint_state(&run_dir) {
+        (report.steps, report.updates, report.version) = state;
+    }
     let _ = runtime.block_on(async { session.close().await });
     if !learner_ok {
         return Err(Error::Run("the learner failed (its messages are above)".into()));
+    }
+    if actors_died {
+        return Err(Error::Run(format!(
+            "every actor exited, so training stopped at {} steps (checkpoint written; --resume continues)",
+            report.steps
+        )));
     }
     if doom {
         match crate::plot::frags(&run_dir) {

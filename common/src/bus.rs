@@ -59,7 +59,8 @@ pub struct BusConfig {
     pub listen: Vec<String>,
     /// A zenoh JSON5 configuration file (relative to the run config).
     pub zenoh_config: Option<PathBuf>,
-    /// Look for peers by multicast (default: on, zenoh's default).
+    /// Look for peers by multicast (default: on, zenoh's default). Any bus
+    /// flag on the command line replaces this whole section.
     pub multicast_scouting: Option<bool>,
 }
 
@@ -73,16 +74,29 @@ pub fn free_loopback_endpoint() -> Result<String> {
 }
 
 impl BusArgs {
-    /// These flags over a run config's `[bus]`: each flag given wins, the
-    /// section fills in the rest.
+    /// True when no bus flag was given.
+    pub fn is_empty(&self) -> bool {
+        self.mode.is_none()
+            && self.connect.is_empty()
+            && self.listen.is_empty()
+            && self.zenoh_config.is_none()
+            && !self.no_multicast_scouting
+    }
+
+    /// These flags, or a run config's `[bus]` when none is given: flags
+    /// replace the section whole, so a process told where the bus is (as
+    /// `segdoom train` tells its roles) never also listens where the
+    /// section says.
     pub fn over(&self, section: &BusConfig) -> Self {
-        let pick = |flag: &Vec<String>, conf: &Vec<String>| if flag.is_empty() { conf.clone() } else { flag.clone() };
+        if !self.is_empty() {
+            return self.clone();
+        }
         Self {
-            mode: self.mode.or(section.mode),
-            connect: pick(&self.connect, &section.connect),
-            listen: pick(&self.listen, &section.listen),
-            zenoh_config: self.zenoh_config.clone().or_else(|| section.zenoh_config.clone()),
-            no_multicast_scouting: self.no_multicast_scouting || section.multicast_scouting == Some(false),
+            mode: section.mode,
+            connect: section.connect.clone(),
+            listen: section.listen.clone(),
+            zenoh_config: section.zenoh_config.clone(),
+            no_multicast_scouting: section.multicast_scouting == Some(false),
         }
     }
 
@@ -189,15 +203,19 @@ mod tests {
             multicast_scouting: Some(false),
             ..BusConfig::default()
         };
+        // No flags: the section.
+        let from_section = BusArgs::default().over(&section);
+        assert_eq!(from_section.mode, Some(Mode::Client));
+        assert!(from_section.no_multicast_scouting);
+        assert_eq!(
+            from_section.to_flags(),
+            ["--mode", "client", "--connect", "tcp/10.0.0.5:7447", "--no-multicast-scouting"].map(String::from)
+        );
+        // Any flag: the flags alone.
         let flags = BusArgs { connect: vec!["tcp/127.0.0.1:1".into()], ..BusArgs::default() };
         let merged = flags.over(&section);
-        assert_eq!(merged.mode, Some(Mode::Client));
-        assert_eq!(merged.connect, vec!["tcp/127.0.0.1:1".to_string()]);
-        assert!(merged.no_multicast_scouting);
-        assert_eq!(
-            merged.to_flags(),
-            ["--mode", "client", "--connect", "tcp/127.0.0.1:1", "--no-multicast-scouting"].map(String::from)
-        );
+        assert_eq!((merged.mode, merged.no_multicast_scouting), (None, false));
+        assert_eq!(merged.to_flags(), ["--connect", "tcp/127.0.0.1:1"].map(String::from));
     }
 
     #[test]

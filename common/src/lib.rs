@@ -48,7 +48,7 @@ pub enum Error {
     #[error("bus: {0}")]
     Bus(String),
     /// Another live process holds this role's id.
-    #[error("another {kind} with id {id:?} is live on run {run:?}: give this one another id (--id), or stop the other")]
+    #[error("another {kind} with id {id:?} is live on run {run:?}: stop it, or give this one another id (--id)")]
     Duplicate {
         /// The role kind.
         kind: &'static str,

@@ -2,9 +2,9 @@
 //!
 //! A config names files in one of three ways:
 //! - `maps:NAME`: `NAME` in the maps directory (the thesis WADs and
-//!   `bots.cfg`). The presets and every config `segdoom train` writes into a
-//!   run directory name maps this way, so a run resumes on another machine or
-//!   in a container, wherever its maps lie there;
+//!   `bots.cfg`). The presets name maps this way, and a run directory's
+//!   config keeps such names, so a run resumes on another machine or in a
+//!   container, wherever the maps lie there;
 //! - an absolute path, as it is;
 //! - a relative path: relative to the directory of the config file that
 //!   names it (never to the working directory).

@@ -69,11 +69,39 @@ pub struct Presence {
     id: ComponentId,
 }
 
+/// A role's id, checked free on its run but not yet announced: a role
+/// claims its id first, sets up what it serves, then goes live, so whoever
+/// sees it live (`segdoom status --wait`) finds it serving.
+pub struct Claim {
+    session: zenoh::Session,
+    key: KeyExpr<'static>,
+    run: RunId,
+    id: ComponentId,
+}
+
+impl Claim {
+    /// Announces the role: its stats queryable, then its liveliness token.
+    pub fn go_live(self) -> Result<Presence> {
+        // The stats queryable first: whoever sees the token can query it.
+        let stats_key = keys::stats(&self.run, &self.id)?;
+        let stats = Latest::declare(&self.session, stats_key.clone(), stats_key)?;
+        let token = self.session.liveliness().declare_token(self.key).wait().map_err(bus)?;
+        Ok(Presence { _token: token, stats, id: self.id })
+    }
+}
+
 impl Presence {
-    /// Announces `kind`/`id` on `run`. Refused, with an error naming the id,
-    /// while another live process holds the same token after
-    /// [`DUPLICATE_WAIT`].
+    /// Announces `kind`/`id` on `run` at once: [`Presence::claim`] then
+    /// [`Claim::go_live`].
     pub fn declare(session: &zenoh::Session, run: &RunId, kind: ComponentKind, id: &ComponentId) -> Result<Self> {
+        Self::claim(session, run, kind, id)?.go_live()
+    }
+
+    /// Checks that no other live process holds `kind`/`id` on `run`: refused,
+    /// with an error naming the id, while one still does after
+    /// [`DUPLICATE_WAIT`]. (Two processes starting at the same moment can
+    /// both pass: the check is not a lock.)
+    pub fn claim(session: &zenoh::Session, run: &RunId, kind: ComponentKind, id: &ComponentId) -> Result<Claim> {
         let key = keys::alive(run, kind, id)?;
         let deadline = Instant::now() + DUPLICATE_WAIT;
         let mut warned = false;
@@ -87,11 +115,7 @@ impl Presence {
             }
             std::thread::sleep(Duration::from_millis(500));
         }
-        // The stats queryable first: whoever sees the token can query it.
-        let stats_key = keys::stats(run, id)?;
-        let stats = Latest::declare(session, stats_key.clone(), stats_key)?;
-        let token = session.liveliness().declare_token(key).wait().map_err(bus)?;
-        Ok(Self { _token: token, stats, id: id.clone() })
+        Ok(Claim { session: session.clone(), key, run: run.clone(), id: id.clone() })
     }
 
     /// The id it announces.

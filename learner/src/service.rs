@@ -239,7 +239,8 @@ pub fn run(
         ..Progress::default()
     };
     let id = ComponentId::new(LEARNER_ID).map_err(bus_err)?;
-    let presence = Presence::declare(session, run, ComponentKind::Learner, &id).map_err(bus_err)?;
+    // One learner per run; it goes live once it serves weights and takes rollouts.
+    let claim = Presence::claim(session, run, ComponentKind::Learner, &id).map_err(bus_err)?;
     let weights =
         Latest::declare(session, keys::weights(run).map_err(bus_err)?, keys::weights_latest(run).map_err(bus_err)?)
             .map_err(bus_err)?;
@@ -297,6 +298,7 @@ pub fn run(
         weights.put(bytes).map_err(bus_err)
     };
     publish(&learner.policy, progress.version)?;
+    let presence = claim.go_live().map_err(bus_err)?;
     tracing::info!(version = progress.version, "published the initial weights; waiting for rollouts");
     let started = Instant::now();
     let steps_at_start = progress.steps;

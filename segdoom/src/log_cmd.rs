@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use segdoom_cluster::args::RunArgs;
-use segdoom_cluster::config::Source;
+use segdoom_cluster::config::{Maps, Source};
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::presence::Presence;
@@ -59,7 +59,7 @@ pub struct RecorderArgs {
 pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
     let r = &args.run;
     let every_run = r.config.is_none() && r.preset.is_none() && r.run.is_none();
-    let loaded = r.load(Source::Defaults, |_| {})?;
+    let loaded = r.load(Source::Defaults, Maps::NotNeeded, |_| {})?;
     let section = loaded.config.recorder.clone();
     let run = (!every_run).then(|| loaded.config.run.clone());
     let Some(out) = args.out.clone().or(section.out) else {
@@ -73,10 +73,15 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
     metadata.insert("run".into(), run.clone().unwrap_or_else(|| "*".into()));
     if let Some(path) = &r.config {
         let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        if let Some(wad) = text.lines().find_map(|l| l.trim().strip_prefix("wad = ")) {
-            metadata.insert("map".into(), wad.trim_matches('"').to_string());
-        }
         metadata.insert("config".into(), text);
+    }
+    // The map as a file here (`replay heatmap` reads it), not as the config names it.
+    if let segdoom_actor::env::EnvConfig::Doom(d) = &loaded.config.actor.env
+        && let Some(wad) = &d.game.wad
+        && !every_run
+        && wad.is_file()
+    {
+        metadata.insert("map".into(), wad.display().to_string());
     }
     if !(args.flush_s.is_finite() && args.flush_s > 0.0) {
         bail!("--flush-s must be a positive number of seconds");
@@ -103,16 +108,18 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
             None => None,
         };
         let r = tokio::task::spawn_blocking(move || {
-            // A recorder of one run is one of its roles: live and with stats.
-            let presence = match &who {
-                Some((run, id)) => match Presence::declare(&session, run, ComponentKind::Recorder, id) {
-                    Ok(p) => Some(p),
-                    Err(e) => return (Err(anyhow::Error::from(e)), session),
-                },
-                None => None,
+            let run_recorder = || -> anyhow::Result<_> {
+                // A recorder of one run is one of its roles: its id claimed
+                // first, live (with stats) once it is subscribed.
+                let claim = match &who {
+                    Some((run, id)) => Some(Presence::claim(&session, run, ComponentKind::Recorder, id)?),
+                    None => None,
+                };
+                let sub = segdoom_eplog::recorder::Recorder::subscribe(&session, &key)?;
+                let presence = claim.map(segdoom_common::presence::Claim::go_live).transpose()?;
+                Ok(sub.record(writer, &shutdown, flush, max, presence.as_ref())?)
             };
-            let r = segdoom_eplog::recorder::record(&session, &key, writer, &shutdown, flush, max, presence.as_ref());
-            (r.map_err(anyhow::Error::from), session)
+            (run_recorder(), session)
         })
         .await
         .context("the recorder thread panicked")?;

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use segdoom_cluster::args::RunArgs;
-use segdoom_cluster::config::Source;
+use segdoom_cluster::config::{DEFAULT_PRESET, Maps, Source};
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::shutdown::{Shutdown, ShutdownTrigger, trigger_on_signals};
 
@@ -65,7 +65,7 @@ pub struct ActorArgs {
 /// Runs the actor until `--steps` or Ctrl-C/SIGTERM.
 pub fn actor(args: ActorArgs) -> anyhow::Result<()> {
     // Without a config: every default (4 deathmatches on vizdoom's bundled map).
-    let loaded = args.run.load(Source::Defaults, |c| {
+    let loaded = args.run.load(Source::Defaults, Maps::Needed, |c| {
         if let Some(n) = args.envs {
             c.actor.envs = n;
         }
@@ -119,6 +119,16 @@ pub struct RunDirArgs {
     pub total_steps: Option<u64>,
 }
 
+/// The config a learner or `train` reads without --config or --preset: a
+/// resumed run's own `config.toml` (so `--resume` continues the run it
+/// names, not the default preset), else the default preset.
+pub fn resume_source(run: &RunArgs, dir: &RunDirArgs) -> Source {
+    let run_dir =
+        dir.run_dir.clone().unwrap_or_else(|| PathBuf::from("runs").join(run.run.as_deref().unwrap_or(DEFAULT_PRESET)));
+    let saved = run_dir.join("config.toml");
+    if dir.resume && saved.is_file() { Source::File(saved) } else { Source::Preset(DEFAULT_PRESET.into()) }
+}
+
 /// `segdoom learner` arguments.
 #[derive(Debug, clap::Args)]
 pub struct LearnerArgs {
@@ -136,7 +146,7 @@ const PROGRESS_EVERY: Duration = Duration::from_secs(30);
 
 /// Runs the learner until `total_steps` or Ctrl-C/SIGTERM; leaves a checkpoint.
 pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
-    let loaded = args.run.load(Source::Preset(segdoom_cluster::config::DEFAULT_PRESET.into()), |c| {
+    let loaded = args.run.load(resume_source(&args.run, &args.dir), Maps::NotNeeded, |c| {
         if let Some(n) = args.dir.total_steps {
             c.learner.ppo.total_steps = n;
         }
@@ -188,13 +198,16 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
 pub struct RouterArgs {
     #[command(flatten)]
     bus: segdoom_common::bus::BusArgs,
+    /// Stop when standard input closes.
+    #[arg(long, hide = true)]
+    stop_on_stdin_eof: bool,
 }
 
 /// Routes until Ctrl-C/SIGTERM.
 pub fn router(args: RouterArgs) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         let (trigger, shutdown) = Shutdown::new();
-        trigger_on_signals(trigger);
+        stop_signals(trigger, args.stop_on_stdin_eof);
         segdoom_cluster::router::run(&args.bus, shutdown).await
     })?;
     Ok(())
@@ -223,8 +236,8 @@ pub struct StatusArgs {
 /// Prints the live roles of a run.
 pub fn status(args: StatusArgs) -> anyhow::Result<()> {
     let run = RunId::new(args.run.clone())?;
-    if !(args.timeout.is_finite() && args.timeout > 0.0) {
-        anyhow::bail!("--timeout {}: give a positive number of seconds", args.timeout);
+    if !(args.timeout > 0.0 && args.timeout <= 86_400.0) {
+        anyhow::bail!("--timeout {}: give a number of seconds from 0 to 86400", args.timeout);
     }
     let status = segdoom_cluster::status::wait_for(&args.bus, &run, &args.wait, Duration::from_secs_f64(args.timeout))?;
     if args.json {

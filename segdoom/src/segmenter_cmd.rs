@@ -8,7 +8,7 @@ use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use segdoom_bench::DeviceArgs;
 use segdoom_cluster::args::RunArgs;
-use segdoom_cluster::config::Source;
+use segdoom_cluster::config::{Maps, Source};
 use segdoom_common::keys::{ComponentId, RunId};
 use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
 use segdoom_segmenter::data::Dataset;
@@ -325,7 +325,7 @@ pub struct ServeArgs {
 }
 
 fn serve_cmd(a: ServeArgs) -> anyhow::Result<()> {
-    let loaded = a.run.load(Source::Defaults, |_| {})?;
+    let loaded = a.run.load(Source::Defaults, Maps::NotNeeded, |_| {})?;
     let section = &loaded.config.segmenter;
     let max_wait_ms = a.max_wait_ms.or(section.max_wait_ms).unwrap_or(5.0);
     if !(0.0..=10_000.0).contains(&max_wait_ms) {

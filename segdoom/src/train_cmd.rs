@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::bail;
 use segdoom_actor::acting::PolicyKind;
 use segdoom_cluster::args::RunArgs;
-use segdoom_cluster::config::{DEFAULT_PRESET, Source};
+use segdoom_cluster::config::{DEFAULT_PRESET, Maps, Source};
 use segdoom_cluster::eval::{EvalJob, EvalSummary, evaluate};
 use segdoom_common::bus::{BusArgs, Mode, free_loopback_endpoint};
 use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
@@ -25,7 +25,7 @@ pub struct TrainArgs {
 
 /// Runs training to `total_steps` or Ctrl-C, leaving a checkpoint either way.
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
-    let loaded = args.run.load(Source::Preset(DEFAULT_PRESET.into()), |c| {
+    let loaded = args.run.load(crate::roles_cmd::resume_source(&args.run, &args.dir), Maps::Needed, |c| {
         if let Some(n) = args.actors {
             c.train.actors = n;
         }
@@ -99,7 +99,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         Some(dir) => Source::File(dir.join("config.toml")),
         None => Source::Preset(DEFAULT_PRESET.into()),
     };
-    let loaded = args.run.load(default, |c| {
+    let loaded = args.run.load(default, Maps::Needed, |c| {
         if let Some(n) = args.envs {
             c.actor.envs = n;
         }
@@ -107,8 +107,9 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         c.actor.deterministic = !args.stochastic;
         c.actor.policy = if args.random { PolicyKind::Random } else { PolicyKind::Network };
     })?;
-    // Its own loopback router unless told where the bus is.
-    let mut bus = args.run.bus(&loaded.config);
+    // Its own loopback router unless the command line says where the bus
+    // is (the run's [bus] is where it trained, maybe a router long gone).
+    let mut bus = args.run.bus.clone();
     if bus.connect.is_empty() && bus.listen.is_empty() && bus.zenoh_config.is_none() {
         bus = BusArgs {
             mode: Some(Mode::Router),

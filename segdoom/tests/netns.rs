@@ -35,6 +35,8 @@ impl Hosts {
         let names = [format!("{p}-hub"), format!("{p}-a1"), format!("{p}-a2")];
         let hosts = Self { names, children: Vec::new() };
         for n in &hosts.names {
+            // One left by a killed run of a process with the same pid.
+            let _ = Command::new("ip").args(["netns", "del", n]).output();
             sh(&["netns", "add", n]);
             sh(&["-n", n, "link", "set", "lo", "up"]);
         }
@@ -53,13 +55,15 @@ impl Hosts {
     }
 
     /// `segdoom ARGS` in namespace `host`, with an empty environment, its
-    /// log in `logs/<name>.log`.
+    /// log in `logs/<name>.log`. It stops when this test's end of its stdin
+    /// closes, so even a killed test leaves nothing running.
     fn spawn(&mut self, host: usize, name: &str, args: &[&str], logs: &Path) {
         let log = std::fs::File::create(logs.join(format!("{name}.log"))).unwrap();
         let child = Command::new("ip")
             .args(["netns", "exec", &self.names[host], "env", "-i", BIN])
             .args(args)
-            .stdin(Stdio::null())
+            .arg("--stop-on-stdin-eof")
+            .stdin(Stdio::piped())
             .stdout(log.try_clone().unwrap())
             .stderr(log)
             .spawn()

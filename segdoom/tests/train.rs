@@ -138,6 +138,27 @@ fn resume_continues_and_bad_configs_stop_at_start() {
     }
 }
 
+/// Actors that cannot start do not leave `train` waiting for rollouts: it
+/// stops the learner (with a checkpoint) and says what happened.
+#[test]
+fn train_stops_when_every_actor_dies() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset =
+        std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/cartpole.toml")).unwrap();
+    let cfg = dir.path().join("broken.toml");
+    // No GPU here: the actors fail to start, the learner (on the CPU) does not.
+    let body = preset.replace("[actor]\n", "[actor]\ndevice = \"cuda:7\"\n");
+    assert!(body.contains("cuda:7"));
+    std::fs::write(&cfg, &body).unwrap();
+    let run_dir = dir.path().join("b");
+    let out =
+        segdoom(&["train", "--config", cfg.to_str().unwrap(), "--run-dir", run_dir.to_str().unwrap()], dir.path());
+    let t = text(&out);
+    assert!(!out.status.success() && t.contains("every actor exited"), "{t}");
+    assert!(t.contains("actor-0 | ") && t.contains("cuda"), "the actor's own error reaches the log: {t}");
+    assert!(run_dir.join("checkpoint/state.json").is_file(), "the learner stopped with a checkpoint");
+}
+
 #[test]
 fn async_mode_learns_and_reports_policy_lag() {
     let dir = tempfile::tempdir().unwrap();

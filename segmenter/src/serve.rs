@@ -168,8 +168,9 @@ pub fn serve(
     let depth = Arc::new(AtomicUsize::new(0));
     let errors = Arc::new(AtomicUsize::new(0));
     let key = keys::segment(&config.run).map_err(bus)?;
-    // Liveliness first: a second service with this id is refused before it serves.
-    let stats_pub = Presence::declare(session, &config.run, ComponentKind::Segmenter, &config.id).map_err(bus)?;
+    // A second service with this id is refused before it serves; it goes
+    // live once its queryable answers.
+    let claim = Presence::claim(session, &config.run, ComponentKind::Segmenter, &config.id).map_err(bus)?;
     let (queue, failed) = (depth.clone(), errors.clone());
     let queryable = session
         .declare_queryable(key.clone())
@@ -201,6 +202,7 @@ pub fn serve(
         })
         .wait()
         .map_err(bus)?;
+    let stats_pub = claim.go_live().map_err(bus)?;
     tracing::info!(key = %key, backbone = ?model.spec().backbone, device = ?model.device(), max_batch = config.max_batch,
         max_wait_ms = config.max_wait.as_secs_f64() * 1e3, "segmentation service ready");
     let started = Instant::now();
