@@ -1,7 +1,7 @@
 //! The arguments every role, `train` and `eval` share: which run config,
 //! which run, where the maps are, and the bus.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use segdoom_common::bus::BusArgs;
 
@@ -40,6 +40,16 @@ impl RunArgs {
             (None, Some(name)) => Source::Preset(name.clone()),
             (None, None) => default,
         }
+    }
+
+    /// The config a learner or `train` reads without --config or --preset: a
+    /// resumed run's own `config.toml` (so `--resume` continues the run it
+    /// names, not the default preset), else the default preset.
+    pub fn resume_source(&self, run_dir: Option<&Path>, resume: bool) -> Source {
+        let default_dir = || PathBuf::from("runs").join(self.run.as_deref().unwrap_or(config::DEFAULT_PRESET));
+        let saved = run_dir.map_or_else(default_dir, Path::to_path_buf).join("config.toml");
+        let preset = Source::Preset(config::DEFAULT_PRESET.into());
+        if resume && saved.is_file() { self.source(Source::File(saved)) } else { self.source(preset) }
     }
 
     /// Loads the run config with `--run` and then `edit` applied; `maps`

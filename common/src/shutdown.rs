@@ -52,6 +52,21 @@ impl Shutdown {
     }
 }
 
+/// Ctrl-C/SIGTERM, and with `stdin_eof` the end of standard input (how
+/// `segdoom train` stops the roles it starts, and why they stop if it
+/// dies), trigger `trigger` (spawned on the current runtime).
+pub fn stop_signals(trigger: ShutdownTrigger, stdin_eof: bool) {
+    if stdin_eof {
+        let t = trigger.clone();
+        std::thread::spawn(move || {
+            let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
+            tracing::info!("standard input closed: stopping");
+            t.trigger();
+        });
+    }
+    trigger_on_signals(trigger);
+}
+
 /// Triggers `trigger` on the first Ctrl-C or SIGTERM (spawned on the current
 /// runtime).
 pub fn trigger_on_signals(trigger: ShutdownTrigger) {

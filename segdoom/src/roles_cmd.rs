@@ -6,9 +6,9 @@ use std::time::Duration;
 
 use anyhow::Context;
 use segdoom_cluster::args::RunArgs;
-use segdoom_cluster::config::{DEFAULT_PRESET, Maps, Source};
+use segdoom_cluster::config::{Maps, Source};
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
-use segdoom_common::shutdown::{Shutdown, ShutdownTrigger, trigger_on_signals};
+use segdoom_common::shutdown::Shutdown;
 
 /// How long a role keeps trying to reach its router before it gives up.
 pub const BUS_PATIENCE: Duration = Duration::from_secs(60);
@@ -23,19 +23,7 @@ pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .context("cannot start the async runtime")
 }
 
-/// Ctrl-C/SIGTERM, and with `stdin_eof` the end of standard input, stop
-/// the role (must run inside the runtime).
-pub fn stop_signals(trigger: ShutdownTrigger, stdin_eof: bool) {
-    if stdin_eof {
-        let t = trigger.clone();
-        std::thread::spawn(move || {
-            let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
-            tracing::info!("standard input closed: stopping");
-            t.trigger();
-        });
-    }
-    trigger_on_signals(trigger);
-}
+use segdoom_common::shutdown::stop_signals;
 
 /// `segdoom actor` arguments.
 #[derive(Debug, clap::Args)]
@@ -119,16 +107,6 @@ pub struct RunDirArgs {
     pub total_steps: Option<u64>,
 }
 
-/// The config a learner or `train` reads without --config or --preset: a
-/// resumed run's own `config.toml` (so `--resume` continues the run it
-/// names, not the default preset), else the default preset.
-pub fn resume_source(run: &RunArgs, dir: &RunDirArgs) -> Source {
-    let run_dir =
-        dir.run_dir.clone().unwrap_or_else(|| PathBuf::from("runs").join(run.run.as_deref().unwrap_or(DEFAULT_PRESET)));
-    let saved = run_dir.join("config.toml");
-    if dir.resume && saved.is_file() { Source::File(saved) } else { Source::Preset(DEFAULT_PRESET.into()) }
-}
-
 /// `segdoom learner` arguments.
 #[derive(Debug, clap::Args)]
 pub struct LearnerArgs {
@@ -146,11 +124,12 @@ const PROGRESS_EVERY: Duration = Duration::from_secs(30);
 
 /// Runs the learner until `total_steps` or Ctrl-C/SIGTERM; leaves a checkpoint.
 pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
-    let loaded = args.run.load(resume_source(&args.run, &args.dir), Maps::NotNeeded, |c| {
-        if let Some(n) = args.dir.total_steps {
-            c.learner.ppo.total_steps = n;
-        }
-    })?;
+    let loaded =
+        args.run.load(args.run.resume_source(args.dir.run_dir.as_deref(), args.dir.resume), Maps::NotNeeded, |c| {
+            if let Some(n) = args.dir.total_steps {
+                c.learner.ppo.total_steps = n;
+            }
+        })?;
     let run = RunId::new(loaded.config.run.clone())?;
     let run_dir = args.dir.run_dir.clone().unwrap_or_else(|| segdoom_learner::service::default_run_dir(&run));
     let toml = segdoom_cluster::launch::prepare_run_dir(&loaded, &run_dir, args.dir.resume)?;

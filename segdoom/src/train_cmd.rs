@@ -25,14 +25,15 @@ pub struct TrainArgs {
 
 /// Runs training to `total_steps` or Ctrl-C, leaving a checkpoint either way.
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
-    let loaded = args.run.load(crate::roles_cmd::resume_source(&args.run, &args.dir), Maps::Needed, |c| {
-        if let Some(n) = args.actors {
-            c.train.actors = n;
-        }
-        if let Some(n) = args.dir.total_steps {
-            c.learner.ppo.total_steps = n;
-        }
-    })?;
+    let loaded =
+        args.run.load(args.run.resume_source(args.dir.run_dir.as_deref(), args.dir.resume), Maps::Needed, |c| {
+            if let Some(n) = args.actors {
+                c.train.actors = n;
+            }
+            if let Some(n) = args.dir.total_steps {
+                c.learner.ppo.total_steps = n;
+            }
+        })?;
     // The launcher's router takes the command line's bus flags only: the
     // run config's [bus] is how roles reach a cluster's router.
     let job = segdoom_cluster::launch::TrainJob {
