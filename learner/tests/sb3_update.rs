@@ -2,10 +2,13 @@
 //! rollout and the same initial weights (`python/checks/ppo_sb3.py`): the
 //! advantages, and every tensor after the update (weights and batch-norm
 //! running statistics), agree within float tolerance. One minibatch covers
-//! the rollout, so shuffling order cannot differ.
+//! the rollout, so shuffling order cannot differ. The biases that feed a
+//! batch norm have no true gradient and are compared by their effect on the
+//! network's outputs instead (`same_training_outputs`).
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
 
@@ -121,8 +124,7 @@ fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
     let out = Command::new(env!("SEGDOOM_PYTHON_EXE")).arg(&script).arg(&case_file).output().expect("python");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 
-    let theirs: std::collections::HashMap<String, Tensor> =
-        Tensor::read_safetensors(&output).unwrap().into_iter().collect();
+    let theirs: HashMap<String, Tensor> = Tensor::read_safetensors(&output).unwrap().into_iter().collect();
     let adv = by_step(&rollout.advantages);
     let ret = by_step(&rollout.returns);
     assert!(
@@ -131,17 +133,28 @@ fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
     );
     assert!(ret.allclose(&theirs["sb3.returns"].to_kind(Kind::Float), 1e-5, 1e-5, false), "{name}: returns differ");
 
-    let before: std::collections::HashMap<String, Tensor> =
+    let before: HashMap<String, Tensor> =
         policy.var_store().variables().into_iter().map(|(k, v)| (k, v.detach().copy())).collect();
     let mut adam = Adam::new(config.learning_rate);
     let stats =
         update(&policy, &mut adam, &rollout, &config, 0, &mut SplitMix64(1), Device::Cpu, Decoding::Inline).unwrap();
     assert_eq!(stats.gradient_steps, config.n_epochs, "one minibatch per epoch");
+    let vars = policy.var_store().variables();
     let mut worst = 0f64;
-    for (k, ours) in policy.var_store().variables() {
-        let t = theirs.get(&k).unwrap_or_else(|| panic!("{name}: SB3 has no {k}"));
-        let moved = f64::try_from((&ours - &before[&k]).abs().max()).unwrap();
-        let diff = f64::try_from((&ours - t).abs().max()).unwrap();
+    let mut noise = HashMap::new();
+    for (k, ours) in &vars {
+        let t = theirs.get(k).unwrap_or_else(|| panic!("{name}: SB3 has no {k}"));
+        let moved = f64::try_from((ours - &before[k]).abs().max()).unwrap();
+        let diff = f64::try_from((ours - t).abs().max()).unwrap();
+        if feeds_batch_norm(k, &vars) {
+            // Adam moves a parameter by at most about the learning rate per
+            // step (m/sqrt(v) <= 1.001 over the first steps), noise or not.
+            let bound = 1.01 * config.learning_rate * stats.gradient_steps as f64;
+            let theirs_moved = f64::try_from((t - &before[k]).abs().max()).unwrap();
+            assert!(moved <= bound && theirs_moved <= bound, "{name}: {k} moved {moved} (SB3 {theirs_moved})");
+            noise.insert(k.clone(), t.copy());
+            continue;
+        }
         worst = worst.max(diff);
         assert!(
             diff <= 2e-5 + 1e-4 * f64::try_from(t.abs().max()).unwrap(),
@@ -151,7 +164,63 @@ fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
             assert!(moved > 0.0 || k.contains("bias"), "{name}: {k} did not train");
         }
     }
+    if !noise.is_empty() {
+        same_training_outputs(&policy, &theirs, &noise, &obs, name);
+    }
     eprintln!("{name}: largest difference to SB3 after {} gradient steps: {worst:e}", stats.gradient_steps);
+}
+
+/// Compares the batch-norm-fed biases by their effect. SB3's updated network
+/// gives the same train-mode outputs (the mode the loss is defined in) with
+/// our values of those biases as with its own: they do not matter, so
+/// excluding them hides nothing. And our network's outputs equal SB3's. Eval
+/// mode is left out on purpose: there the running means hold the momentum-
+/// weighted bias noise of each side (values differed up to 0.3 of the
+/// tolerance in 20 runs, the noise itself up to 0.8).
+fn same_training_outputs(
+    policy: &Policy,
+    theirs: &HashMap<String, Tensor>,
+    noise: &HashMap<String, Tensor>,
+    obs: &Tensor,
+    name: &str,
+) {
+    let network = |biases: Option<&Policy>| {
+        let net = Policy::new(policy.spec().clone(), Device::Cpu, 7).unwrap();
+        let ours = policy.var_store().variables();
+        tch::no_grad(|| {
+            for (k, mut v) in net.var_store().variables() {
+                let from = if biases.is_some() && noise.contains_key(&k) { &ours[&k] } else { &theirs[&k] };
+                v.copy_(from);
+            }
+        });
+        net
+    };
+    // forward_t(.., true) moves running statistics: run each network once.
+    let out = |p: &Policy| tch::no_grad(|| p.forward_t(obs, true));
+    let (sb3, mixed, ours) = (out(&network(None)), out(&network(Some(policy))), out(policy));
+    let diff = |x: &Tensor, y: &Tensor| f64::try_from((x - y).abs().max()).unwrap();
+    let scale = |y: &Tensor| f64::try_from(y.abs().max()).unwrap();
+    for (what, a, b, c) in
+        [("logits", &sb3.logits, &mixed.logits, &ours.logits), ("values", &sb3.values, &mixed.values, &ours.values)]
+    {
+        // Only float rounding separates the first pair.
+        assert!(diff(a, b) <= 1e-6 * (1.0 + scale(a)), "{name}: the batch-norm-fed biases change the {what}");
+        let d = diff(a, c);
+        assert!(d <= 2e-5 + 1e-4 * scale(a), "{name}: train-mode {what} differ from SB3's by {d}");
+    }
+}
+
+/// A bias whose true gradient is zero: that of a layer feeding a batch norm
+/// (`P.N.bias` where `P.(N+1).running_mean` exists). In train mode the norm
+/// subtracts the batch mean, bias included, so the loss does not depend on it;
+/// its computed gradient is summation noise that Adam (eps 1e-5 in SB3's PPO)
+/// turns into steps of up to the learning rate, different in every
+/// implementation.
+fn feeds_batch_norm(k: &str, vars: &HashMap<String, Tensor>) -> bool {
+    let Some((parent, index)) = k.strip_suffix(".bias").and_then(|layer| layer.rsplit_once('.')) else {
+        return false;
+    };
+    index.parse::<usize>().is_ok_and(|i| vars.contains_key(&format!("{parent}.{}.running_mean", i + 1)))
 }
 
 #[test]
