@@ -56,7 +56,26 @@ pub enum Rejected {
     /// The tensors do not load.
     #[error("weights do not load: {0}")]
     Weights(String),
+    /// A NaN or an infinity in the tensors.
+    #[error("non-finite weights (version {0})")]
+    NonFinite(u64),
+    /// Further ahead than any learner gets between two weights an actor
+    /// sees: a rogue or corrupt version (u64::MAX would lock out every
+    /// later real update).
+    #[error("version {got} jumps more than {MAX_VERSION_JUMP} past {current}")]
+    Jump {
+        /// The offered version.
+        got: u64,
+        /// The version acting now.
+        current: u64,
+    },
 }
+
+/// How far past the acting version a `PolicyWeights` may be, once the actor
+/// acts with a learner's weights: at the thesis' ~0.2 updates/s, 10,000
+/// versions are half a day; CartPole's ~10 updates/s a quarter hour of missed
+/// weights. An actor still on its seeded network (version 0) takes any.
+pub const MAX_VERSION_JUMP: u64 = 10_000;
 
 /// The acting policy and its version.
 pub enum Acting {
@@ -190,6 +209,9 @@ impl Acting {
         if w.version <= *version {
             return Err(Rejected::Old { got: w.version, current: *version });
         }
+        if *version > 0 && w.version - *version > MAX_VERSION_JUMP {
+            return Err(Rejected::Jump { got: w.version, current: *version });
+        }
         let wire = w.spec.ok_or_else(|| Rejected::Spec("missing".into()))?;
         let spec = NetworkSpec::from_wire(&wire).map_err(|e| Rejected::Spec(e.to_string()))?;
         if spec != *policy.spec() {
@@ -198,6 +220,9 @@ impl Acting {
         // Load into a new network, so a bad file cannot leave a half-loaded one.
         let mut fresh = Policy::new(spec, policy.device(), 0).map_err(|e| Rejected::Weights(e.to_string()))?;
         fresh.load_safetensors(&w.safetensors).map_err(|e| Rejected::Weights(e.to_string()))?;
+        if !fresh.is_finite() {
+            return Err(Rejected::NonFinite(w.version));
+        }
         **policy = fresh;
         *version = w.version;
         Ok(w.version)
@@ -255,6 +280,13 @@ mod tests {
         let mut corrupt = PolicyWeights::decode(weights("r", 3, &trained).as_slice()).unwrap();
         corrupt.safetensors = corrupt.safetensors.slice(..100);
         assert!(matches!(acting.apply("r", &corrupt.encode_to_vec()), Err(Rejected::Weights(_))));
+        let poisoned = Policy::new(spec.clone(), Device::Cpu, 98).unwrap();
+        tch::no_grad(|| {
+            let mut w = poisoned.var_store().variables().into_values().next().unwrap();
+            let _ = w.fill_(f64::NAN);
+        });
+        assert!(!poisoned.is_finite());
+        assert!(matches!(acting.apply("r", &weights("r", 3, &poisoned)), Err(Rejected::NonFinite(3))));
         assert_eq!(acting.version(), 0);
         assert_eq!(acting.values(&[&obs]).unwrap(), before, "rejected weights never touch the network");
 
@@ -263,6 +295,9 @@ mod tests {
         let want = tch::no_grad(|| trained.forward_t(&Tensor::from_slice(&obs.vector).view([1, 4]), false).values);
         assert_eq!(acting.values(&[&obs]).unwrap(), Vec::<f32>::try_from(want).unwrap());
         assert!(matches!(acting.apply("r", &weights("r", 3, &trained)), Err(Rejected::Old { .. })), "replays");
+        let rogue = weights("r", u64::MAX, &trained);
+        assert!(matches!(acting.apply("r", &rogue), Err(Rejected::Jump { .. })), "no lock-out by u64::MAX");
+        assert_eq!(acting.apply("r", &weights("r", 3 + MAX_VERSION_JUMP, &trained)), Ok(3 + MAX_VERSION_JUMP));
     }
 
     #[test]

@@ -237,6 +237,7 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
         listen: Vec::new(),
         zenoh_config: None,
         no_multicast_scouting: true,
+        max_message_bytes: None,
     };
     let (trigger, shutdown) = Shutdown::new();
     runtime.block_on(async { trigger_on_signals(trigger) });

@@ -22,10 +22,7 @@ pub fn actor_seed(run_seed: u64, id: &ComponentId) -> u64 {
     if let Some(n) = id.as_str().strip_prefix("actor-").and_then(|n| n.parse::<u32>().ok()) {
         return run_seed.wrapping_add(u64::from(n) * 1000);
     }
-    // FNV-1a: stable across builds and platforms (std's hasher is not).
-    let h =
-        id.as_str().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
-    run_seed ^ h
+    run_seed ^ segdoom_torchkit::fs::fnv1a64(id.as_str().as_bytes())
 }
 
 /// What one actor runs: the run's `[actor]` with its identity resolved.

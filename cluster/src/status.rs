@@ -71,10 +71,28 @@ impl RunStatus {
                 ),
                 _ => format!("messages {}  messages/s {}", v("messages"), v("messages_per_second")),
             };
-            let _ = writeln!(out, "  {:<9} {:<24} {detail}", r.kind, r.id);
+            let _ = writeln!(out, "  {:<9} {:<24} {detail}{}", r.kind, r.id, refusals(&r.stats));
         }
         out
     }
+}
+
+/// What a role refused (`rejected_<reason>`, messages) and dropped
+/// (`dropped_<reason>`, samples), the non-zero counters only.
+fn refusals(stats: &BTreeMap<String, f64>) -> String {
+    let mut out = String::new();
+    for (prefix, label) in [("rejected_", "rejected"), ("dropped_", "dropped")] {
+        let parts: Vec<String> = stats
+            .iter()
+            .filter_map(|(k, v)| Some((k.strip_prefix(prefix)?, v)))
+            .filter(|(_, v)| **v > 0.0)
+            .map(|(k, v)| format!("{k} {v:.0}"))
+            .collect();
+        if !parts.is_empty() {
+            let _ = write!(out, "  {label}: {}", parts.join(", "));
+        }
+    }
+    out
 }
 
 /// The live roles of `run` and their latest stats.

@@ -27,10 +27,12 @@
 //! - [`segv1`]: the default mask codec.
 //! - [`image`]: RGB codecs.
 //! - [`frame`]: `EncodedFrame` (the wire message) to and from pixels.
+//! - [`check`]: whole `RolloutChunk`s from the bus checked against the run.
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
+pub mod check;
 pub mod frame;
 pub mod image;
 pub mod rle;

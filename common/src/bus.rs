@@ -44,6 +44,11 @@ pub struct BusArgs {
     /// Do not look for peers by multicast (use explicit --connect endpoints).
     #[arg(long)]
     pub no_multicast_scouting: bool,
+    /// The largest message this session takes (zenoh drops larger ones as
+    /// they arrive; its default is 1 GiB). Set by a role from its config,
+    /// not a flag.
+    #[arg(skip)]
+    pub max_message_bytes: Option<usize>,
 }
 
 /// The `[bus]` section of a run config: how every role of the run reaches
@@ -97,6 +102,7 @@ impl BusArgs {
             listen: section.listen.clone(),
             zenoh_config: section.zenoh_config.clone(),
             no_multicast_scouting: section.multicast_scouting == Some(false),
+            max_message_bytes: self.max_message_bytes,
         }
     }
 
@@ -125,7 +131,14 @@ impl BusArgs {
     /// Args for a peer on loopback that only talks to the given endpoints:
     /// what tests and `segdoom train` use.
     pub fn loopback(listen: Vec<String>, connect: Vec<String>) -> Self {
-        Self { mode: Some(Mode::Peer), connect, listen, zenoh_config: None, no_multicast_scouting: true }
+        Self {
+            mode: Some(Mode::Peer),
+            connect,
+            listen,
+            zenoh_config: None,
+            no_multicast_scouting: true,
+            max_message_bytes: None,
+        }
     }
 
     /// The zenoh configuration these flags describe.
@@ -151,6 +164,9 @@ impl BusArgs {
         }
         if self.no_multicast_scouting {
             set("scouting/multicast/enabled", "false".into())?;
+        }
+        if let Some(n) = self.max_message_bytes {
+            set("transport/link/rx/max_message_size", n.to_string())?;
         }
         Ok(config)
     }

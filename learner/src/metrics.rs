@@ -2,11 +2,13 @@
 //! SB3's names where SB3 has them (`rollout/ep_rew_mean`, `train/approx_kl`,
 //! ...), plus frags, buffer bytes, policy lag and dropped samples.
 
+use std::collections::VecDeque;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use segdoom_proto::v1::EpisodeSummary;
+use serde::{Deserialize, Serialize};
 
 use segdoom_torchkit::tb::EventWriter;
 
@@ -35,6 +37,51 @@ pub struct Progress {
     pub memory: Memory,
     /// The last update's stats.
     pub last_update: UpdateStats,
+}
+
+/// Episodes' returns for `rollout/ep_rew_mean` (SB3 keeps the last 100).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeWindow {
+    returns: VecDeque<f64>,
+    lengths: VecDeque<f64>,
+    frags: VecDeque<f64>,
+    /// Episodes seen in all.
+    pub seen: u64,
+}
+
+impl EpisodeWindow {
+    /// An empty window after `seen` episodes.
+    pub fn starting_at(seen: u64) -> Self {
+        Self { seen, ..Self::default() }
+    }
+
+    /// Adds an episode.
+    pub fn push(&mut self, e: &EpisodeSummary) {
+        for (q, v) in [
+            (&mut self.returns, f64::from(e.total_reward)),
+            (&mut self.lengths, f64::from(e.length)),
+            (&mut self.frags, f64::from(e.frags)),
+        ] {
+            q.push_back(v);
+            if q.len() > 100 {
+                q.pop_front();
+            }
+        }
+        self.seen += 1;
+    }
+
+    fn mean(q: &VecDeque<f64>) -> Option<f64> {
+        (!q.is_empty()).then(|| q.iter().sum::<f64>() / q.len() as f64)
+    }
+
+    /// The means over the window.
+    pub fn means(&self) -> EpisodeMeans {
+        EpisodeMeans {
+            reward: Self::mean(&self.returns),
+            length: Self::mean(&self.lengths),
+            frags: Self::mean(&self.frags),
+        }
+    }
 }
 
 /// Means over the last 100 episodes.

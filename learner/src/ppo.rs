@@ -172,7 +172,19 @@ pub fn trainable(policy: &Policy) -> Vec<(String, Tensor)> {
     v
 }
 
-/// One gradient step on a minibatch; `None` when `target_kl` stops the update.
+/// What one gradient step did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Stepped {
+    /// The step was taken.
+    Took(StepStats),
+    /// The loss or the gradient was not finite: no step (counted by the
+    /// caller), so nothing non-finite reaches the weights or Adam's moments.
+    NonFinite,
+    /// `target_kl` stops the update.
+    KlStop,
+}
+
+/// One gradient step on a minibatch.
 ///
 /// The gradients come back from autograd as fresh tensors instead of
 /// accumulating into each parameter's `.grad` (torch's `autograd.grad`):
@@ -186,15 +198,22 @@ pub fn step(
     mb: &Minibatch,
     config: &PpoConfig,
     clip_range: f64,
-) -> Result<Option<StepStats>> {
+) -> Result<Stepped> {
     let (loss, stats) = losses(policy, mb, config, clip_range);
+    if !stats.loss.is_finite() {
+        return Ok(Stepped::NonFinite);
+    }
     if config.target_kl.is_some_and(|t| stats.approx_kl > 1.5 * t) {
-        return Ok(None);
+        return Ok(Stepped::KlStop);
     }
     let grads = Tensor::f_run_backward(&[&loss], &policy.gradient_inputs(params), false, false)?;
-    let (_, scale) = grad_norm_scale(&grads, config.max_grad_norm);
+    // The norm is computed for clipping anyway: checking it costs nothing.
+    let (norm, scale) = grad_norm_scale(&grads, config.max_grad_norm);
+    if !norm.is_finite() {
+        return Ok(Stepped::NonFinite);
+    }
     adam.step_with(params, &grads, scale, policy.low_precision_copies());
-    Ok(Some(stats))
+    Ok(Stepped::Took(stats))
 }
 
 #[cfg(test)]

@@ -13,25 +13,28 @@
 //! runs across two streams; a gap in an actor's sequence numbers drops that
 //! actor's partial rollout (counted), never splices it.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{Receiver, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use prost::Message;
+use segdoom_codec::check::{Limits, Reason, Rejection, check_chunk};
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::presence::{Latest, Presence};
 use segdoom_common::shutdown::Shutdown;
 use segdoom_policy::{NetworkSpec, Policy, Precision, SplitMix64};
-use segdoom_proto::v1::{ComponentStats, EpisodeSummary, RolloutChunk, Step};
+use segdoom_proto::v1::{ComponentStats, EpisodeSummary, Step};
 use serde::{Deserialize, Serialize};
+use tch::Tensor;
 use zenoh::Wait;
 
 use crate::buffer::{Carry, Rollout};
 use crate::checkpoint::{self, State};
-use crate::metrics::Metrics;
 pub use crate::metrics::{EpisodeMeans, Progress};
+use crate::metrics::{EpisodeWindow, Metrics};
+
 use crate::ppo::PpoConfig;
 use crate::update::{Decoding, update};
 use crate::{Error, Result};
@@ -76,6 +79,14 @@ pub struct LearnerConfig {
     /// learner`) or `auto` (`bf16` where the CPU or GPU has it natively).
     /// Actors always act in float32.
     pub precision: Precision,
+    /// Environments one actor may send ([`check_chunk`] refuses more, and
+    /// environment indices from here up).
+    pub max_envs: u32,
+    /// Steps one `RolloutChunk` may hold over all its environments.
+    pub max_chunk_steps: u32,
+    /// Largest message the learner takes from the bus, in MiB (refused and
+    /// counted above; zenoh drops those above twice this as they arrive).
+    pub max_message_mib: u32,
 }
 
 impl segdoom_common::config::Validate for LearnerConfig {
@@ -105,6 +116,15 @@ impl segdoom_common::config::Validate for LearnerConfig {
                 message: "gamma and gae_lambda lie in [0, 1]".into(),
             });
         }
+        for (field, v) in [
+            ("learner.max_envs", self.max_envs),
+            ("learner.max_chunk_steps", self.max_chunk_steps),
+            ("learner.max_message_mib", self.max_message_mib),
+        ] {
+            if v == 0 {
+                return Err(ConfigValue { field, message: "must be at least 1".into() });
+            }
+        }
         if self.torch_threads == Some(0) {
             return Err(ConfigValue {
                 field: "learner.torch_threads",
@@ -130,6 +150,10 @@ impl Default for LearnerConfig {
             torch_threads: None,
             max_policy_lag: 1,
             precision: Precision::F32,
+            // Actors send envs x chunk_steps per chunk (4 x 128 by default).
+            max_envs: 64,
+            max_chunk_steps: 16_384,
+            max_message_mib: 256,
         }
     }
 }
@@ -144,43 +168,6 @@ struct StreamBuf {
     steps: Vec<Step>,
     last_value: f32,
     carry: Carry,
-}
-
-/// Episodes' returns for `rollout/ep_rew_mean` (SB3 keeps the last 100).
-#[derive(Default)]
-struct EpisodeWindow {
-    returns: VecDeque<f64>,
-    lengths: VecDeque<f64>,
-    frags: VecDeque<f64>,
-    seen: u64,
-}
-
-impl EpisodeWindow {
-    fn push(&mut self, e: &EpisodeSummary) {
-        for (q, v) in [
-            (&mut self.returns, f64::from(e.total_reward)),
-            (&mut self.lengths, f64::from(e.length)),
-            (&mut self.frags, f64::from(e.frags)),
-        ] {
-            q.push_back(v);
-            if q.len() > 100 {
-                q.pop_front();
-            }
-        }
-        self.seen += 1;
-    }
-
-    fn mean(q: &VecDeque<f64>) -> Option<f64> {
-        (!q.is_empty()).then(|| q.iter().sum::<f64>() / q.len() as f64)
-    }
-
-    fn means(&self) -> EpisodeMeans {
-        EpisodeMeans {
-            reward: Self::mean(&self.returns),
-            length: Self::mean(&self.lengths),
-            frags: Self::mean(&self.frags),
-        }
-    }
 }
 
 /// What a learner trains and where its files go.
@@ -244,11 +231,11 @@ pub fn run(
     let weights =
         Latest::declare(session, keys::weights(run).map_err(bus_err)?, keys::weights_latest(run).map_err(bus_err)?)
             .map_err(bus_err)?;
-    let (chunk_tx, chunks): (_, Receiver<Vec<u8>>) = channel();
+    let (chunk_tx, chunks): (_, Receiver<(String, Vec<u8>)>) = channel();
     let _rollouts = session
         .declare_subscriber(keys::rollout_all(run).map_err(bus_err)?)
         .callback(move |s| {
-            let _ = chunk_tx.send(s.payload().to_bytes().into_owned());
+            let _ = chunk_tx.send((s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned()));
         })
         .wait()
         .map_err(bus_err)?;
@@ -280,19 +267,7 @@ pub fn run(
         .map_err(bus_err)?;
 
     let mut metrics = Metrics::create(run_dir)?;
-    let mut learner = Learner {
-        config,
-        config_toml,
-        spec,
-        run,
-        run_dir,
-        policy,
-        rng: SplitMix64(config.seed ^ 0x5eed_1ea2_0000_0000 ^ state.updates),
-        streams: BTreeMap::new(),
-        next_sequence: HashMap::new(),
-        done: BTreeSet::new(),
-        window: EpisodeWindow { seen: state.episodes, ..EpisodeWindow::default() },
-    };
+    let mut learner = Learner::new(&job, policy, &state);
     let publish = |policy: &Policy, version: u64| -> Result<()> {
         let bytes = policy.to_weights_message(run.as_str(), version).map_err(|e| Error::Config(e.to_string()))?;
         weights.put(bytes).map_err(bus_err)
@@ -309,16 +284,24 @@ pub fn run(
         if last_stats.is_none_or(|t| t.elapsed() >= STATS_INTERVAL) {
             last_stats = Some(Instant::now());
             let live = alive.lock().unwrap_or_else(std::sync::PoisonError::into_inner).len();
-            presence.publish_stats(stats_message(&id, &progress, samples_per_second, live)).map_err(bus_err)?;
+            presence
+                .publish_stats(stats_message(&id, &progress, &learner.counts, samples_per_second, live))
+                .map_err(bus_err)?;
         }
         for bytes in episodes.try_iter() {
-            if let Ok(e) = segdoom_proto::decode::<EpisodeSummary>(&bytes) {
-                learner.window.push(&e);
-                metrics.episodes.record(progress.steps, &e)?;
+            match check_episode(&bytes, run) {
+                Ok(e) => {
+                    learner.window.push(&e);
+                    metrics.episodes.record(progress.steps, &e)?;
+                }
+                Err(r) => learner.counts.reject(&r, "an EpisodeSummary"),
             }
         }
         match chunks.recv_timeout(Duration::from_millis(50)) {
-            Ok(bytes) => progress.dropped_samples += learner.accept(&bytes, progress.version),
+            Ok((key, bytes)) => {
+                let live = alive.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+                progress.dropped_samples += learner.accept(&key, &bytes, progress.version, &live);
+            }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
         }
@@ -326,7 +309,9 @@ pub fn run(
         // Data of actors that left is dropped: their rollout will not finish.
         let gone: Vec<String> = learner.done.iter().filter(|a| !live.contains(*a)).cloned().collect();
         for a in gone {
-            progress.dropped_samples += learner.drop_actor(&a);
+            let n = learner.drop_actor(&a);
+            learner.counts.dropped_left += n;
+            progress.dropped_samples += n;
         }
         let enough = live.len() >= config.min_actors.max(1) as usize;
         let ready = enough
@@ -341,24 +326,9 @@ pub fn run(
             }
             continue;
         }
-        let (rollout, samples, lag) = learner.rollout(progress.version)?;
-        progress.policy_lag = lag;
-        let stats = update(
-            &learner.policy,
-            &mut adam,
-            &rollout,
-            &config.ppo,
-            progress.steps,
-            &mut learner.rng,
-            dev,
-            Decoding::for_device(dev),
-        )?;
-        progress.steps += samples;
-        progress.updates += 1;
-        progress.version += 1;
-        progress.memory = rollout.memory();
-        progress.last_update = stats;
-        progress.episodes = learner.window.seen;
+        if !learner.train(&mut adam, &mut progress, dev)? {
+            continue;
+        }
         let means = learner.window.means();
         progress.ep_rew_mean = means.reward;
         publish(&learner.policy, progress.version)?;
@@ -373,7 +343,7 @@ pub fn run(
         }
     }
     learner.save(&adam, &progress)?;
-    presence.publish_stats(stats_message(&id, &progress, samples_per_second, 0)).map_err(bus_err)?;
+    presence.publish_stats(stats_message(&id, &progress, &learner.counts, samples_per_second, 0)).map_err(bus_err)?;
     tracing::info!(version = progress.version, steps = progress.steps, dir = %checkpoint::dir(run_dir).display(), "learner stopped; checkpoint written");
     Ok(progress)
 }
@@ -383,7 +353,7 @@ const STATS_INTERVAL: Duration = Duration::from_secs(2);
 
 /// The learner's `ComponentStats`: what `segdoom status` and `segdoom
 /// train`'s progress bar show.
-fn stats_message(id: &ComponentId, p: &Progress, samples_per_second: f64, live_actors: usize) -> Vec<u8> {
+fn stats_message(id: &ComponentId, p: &Progress, c: &Counts, samples_per_second: f64, live_actors: usize) -> Vec<u8> {
     let mut values = vec![
         ("policy_version", p.version as f64),
         ("updates", p.updates as f64),
@@ -396,6 +366,19 @@ fn stats_message(id: &ComponentId, p: &Progress, samples_per_second: f64, live_a
     if let Some(r) = p.ep_rew_mean {
         values.push(("ep_rew_mean", r));
     }
+    let names: Vec<String> = c.rejected.keys().map(|r| format!("rejected_{}", r.as_str())).collect();
+    for (name, n) in names.iter().zip(c.rejected.values()) {
+        values.push((name, *n as f64));
+    }
+    values.extend([
+        ("dropped_stale", c.dropped_stale as f64),
+        ("dropped_gap", c.dropped_gap as f64),
+        ("dropped_left", c.dropped_left as f64),
+        ("dropped_small", c.dropped_small as f64),
+        ("dropped_replayed", c.dropped_replayed as f64),
+        ("skipped_steps", c.skipped_steps as f64),
+        ("rolled_back", c.rolled_back as f64),
+    ]);
     ComponentStats::now(id.as_str(), ComponentKind::Learner.as_str(), &values).encode_to_vec()
 }
 
@@ -403,7 +386,6 @@ struct Learner<'a> {
     config: &'a LearnerConfig,
     config_toml: &'a str,
     spec: &'a NetworkSpec,
-    run: &'a RunId,
     run_dir: &'a Path,
     policy: Policy,
     rng: SplitMix64,
@@ -413,32 +395,205 @@ struct Learner<'a> {
     /// Actors whose rollout for the current version is complete.
     done: BTreeSet<String>,
     window: EpisodeWindow,
+    /// What chunks from the bus may hold.
+    limits: Limits,
+    /// Frames decode into this while they are checked.
+    scratch: Vec<u8>,
+    counts: Counts,
 }
 
-impl Learner<'_> {
-    /// Takes a chunk in; returns the samples it had to drop.
-    fn accept(&mut self, bytes: &[u8], version: u64) -> u64 {
-        let chunk = match segdoom_proto::decode::<RolloutChunk>(bytes) {
+/// What the learner refused or dropped, by reason (its `ComponentStats`).
+#[derive(Debug, Default)]
+struct Counts {
+    /// Messages refused whole.
+    rejected: BTreeMap<Reason, u64>,
+    /// Samples of another policy version than training needs.
+    dropped_stale: u64,
+    /// Samples of a partial rollout cut by a sequence gap.
+    dropped_gap: u64,
+    /// Samples of a partial rollout whose actor left.
+    dropped_left: u64,
+    /// Samples of a rollout too small to update on (one, with batch norm).
+    dropped_small: u64,
+    /// Samples of chunks that came again (a sequence number already seen).
+    dropped_replayed: u64,
+    /// Gradient steps skipped for a non-finite loss or gradient.
+    skipped_steps: u64,
+    /// Updates taken back for leaving non-finite weights.
+    rolled_back: u64,
+    /// When each reason was last logged.
+    logged: HashMap<Reason, Instant>,
+}
+
+impl Counts {
+    /// Counts a refused message, logging each reason at most every 10 s: a
+    /// hostile bus must not flood the log either.
+    fn reject(&mut self, r: &Rejection, what: &str) {
+        let n = self.rejected.entry(r.reason).or_default();
+        *n += 1;
+        let now = Instant::now();
+        if self.logged.get(&r.reason).is_none_or(|t| now.duration_since(*t) >= Duration::from_secs(10)) {
+            self.logged.insert(r.reason, now);
+            tracing::warn!(reason = r.reason.as_str(), so_far = *n, "refused {what}: {}", r.detail);
+        }
+    }
+}
+
+/// The learner's limits on chunks from the bus, for its run and network.
+fn chunk_limits(config: &LearnerConfig, spec: &NetworkSpec, run: &RunId) -> Limits {
+    Limits {
+        run: run.as_str().to_string(),
+        spec: spec.to_wire(),
+        max_classes: segdoom_policy::obs::MAX_CLASSES,
+        max_envs: config.max_envs,
+        max_steps: config.max_chunk_steps as usize,
+        max_bytes: (config.max_message_mib as usize) << 20,
+    }
+}
+
+/// An `EpisodeSummary` the learner can average: of this run, finite.
+fn check_episode(bytes: &[u8], run: &RunId) -> std::result::Result<EpisodeSummary, Rejection> {
+    let bad = |reason, detail: String| Err(Rejection { reason, detail });
+    let e = match segdoom_proto::decode::<EpisodeSummary>(bytes) {
+        Ok(e) => e,
+        Err(err) => return bad(Reason::Malformed, err.to_string()),
+    };
+    if e.run_id != run.as_str() {
+        return bad(Reason::OtherRun, format!("run {:?}", e.run_id));
+    }
+    for (what, v) in [("total_reward", e.total_reward), ("frags", e.frags)] {
+        if !(v.is_finite() && v.abs() <= segdoom_codec::check::MAX_SCALAR) {
+            return bad(Reason::NonFinite, format!("{what} {v}"));
+        }
+    }
+    Ok(e)
+}
+
+/// Copies of every variable (weights and batch-norm statistics).
+fn snapshot(policy: &Policy) -> Vec<(String, Tensor)> {
+    tch::no_grad(|| policy.var_store().variables().into_iter().map(|(k, v)| (k, v.copy())).collect())
+}
+
+fn restore(policy: &Policy, backup: &[(String, Tensor)]) {
+    let mut vars = policy.var_store().variables();
+    tch::no_grad(|| {
+        for (k, saved) in backup {
+            if let Some(v) = vars.get_mut(k) {
+                v.copy_(saved);
+            }
+        }
+    });
+    let _ = policy.refresh_low_precision();
+}
+
+impl<'a> Learner<'a> {
+    /// The learner of `job` with `policy`, continuing from `state` (its
+    /// shuffling RNG and episode window too, so resuming is exact).
+    fn new(job: &Job<'a>, policy: Policy, state: &State) -> Self {
+        let config = job.config;
+        Self {
+            config,
+            config_toml: job.config_toml,
+            spec: job.spec,
+            run_dir: job.run_dir,
+            policy,
+            // Checkpoints from before exact resume have no RNG: reseeded.
+            rng: SplitMix64(state.rng.unwrap_or(config.seed ^ 0x5eed_1ea2_0000_0000 ^ state.updates)),
+            streams: BTreeMap::new(),
+            next_sequence: HashMap::new(),
+            done: BTreeSet::new(),
+            window: state.window.clone().unwrap_or(EpisodeWindow::starting_at(state.episodes)),
+            limits: chunk_limits(config, job.spec, job.run),
+            scratch: Vec::new(),
+            counts: Counts::default(),
+        }
+    }
+
+    /// One PPO update on everything held; false when it was taken back for
+    /// leaving non-finite weights (nothing to publish then).
+    fn train(&mut self, adam: &mut Adam, progress: &mut Progress, dev: tch::Device) -> Result<bool> {
+        let (rollout, samples, lag) = self.rollout(progress.version)?;
+        progress.policy_lag = lag;
+        if self.policy.has_batch_norm() && rollout.len() < 2 {
+            // Batch norm cannot train on one sample (what is left when every
+            // other actor died or sent nothing): the next version carries the
+            // same weights, so sync actors go on.
+            self.counts.dropped_small += samples;
+            progress.dropped_samples += samples;
+            progress.version += 1;
+            tracing::warn!(samples, "too few samples for a batch-norm update: skipped");
+            return Ok(true);
+        }
+        // Taken back if the update leaves any weight non-finite.
+        let backup = snapshot(&self.policy);
+        let ppo = &self.config.ppo;
+        let stats =
+            update(&self.policy, adam, &rollout, ppo, progress.steps, &mut self.rng, dev, Decoding::for_device(dev))?;
+        self.counts.skipped_steps += u64::from(stats.skipped_non_finite);
+        if !self.policy.is_finite() {
+            // Never published nor checkpointed: back to the weights before,
+            // with fresh optimiser moments (they may hold the cause).
+            restore(&self.policy, &backup);
+            *adam = Adam::new(ppo.learning_rate);
+            self.counts.rolled_back += 1;
+            progress.dropped_samples += samples;
+            tracing::error!(
+                version = progress.version,
+                "the update left non-finite weights: rolled back, samples dropped"
+            );
+            return Ok(false);
+        }
+        progress.steps += samples;
+        progress.updates += 1;
+        progress.version += 1;
+        progress.memory = rollout.memory();
+        progress.last_update = stats;
+        progress.episodes = self.window.seen;
+        Ok(true)
+    }
+
+    /// Takes a chunk from `key` in, from a live actor once [`check_chunk`]
+    /// passed it; returns the samples it had to drop.
+    fn accept(&mut self, key: &str, bytes: &[u8], version: u64, live: &BTreeSet<String>) -> u64 {
+        let Some(actor) = keys::parse(key).and_then(|p| p.component().map(String::from)) else {
+            let r = Rejection { reason: Reason::WrongActor, detail: format!("a chunk on key {key:?}") };
+            self.counts.reject(&r, "a RolloutChunk");
+            return 0;
+        };
+        // Only actors the learner waits for, and drops when they leave, may
+        // add to the rollout: data from nobody would train unaccounted.
+        if !live.contains(&actor) {
+            let r = Rejection { reason: Reason::NotLive, detail: format!("{actor} has no liveliness token") };
+            self.counts.reject(&r, "a RolloutChunk");
+            return 0;
+        }
+        let chunk = match check_chunk(bytes, &actor, &self.limits, &mut self.scratch) {
             Ok(c) => c,
-            Err(e) => {
-                tracing::warn!(error = %e, "dropped a malformed RolloutChunk");
+            Err(r) => {
+                self.counts.reject(&r, &format!("a RolloutChunk from {actor}"));
                 return 0;
             }
         };
-        let samples: u64 = chunk.envs.iter().map(|e| e.steps.len() as u64).sum();
-        if chunk.run_id != self.run.as_str() {
-            tracing::warn!(run = chunk.run_id, "dropped a chunk of another run");
-            return samples;
-        }
-        let actor = chunk.actor_id.clone();
         let mut dropped = 0;
-        if let Some(&want) = self.next_sequence.get(&actor)
+        let want = self.next_sequence.get(&actor).copied();
+        // Sequence 0 starts an actor's stream (a restarted actor keeps its
+        // id); below the next one expected it is a duplicate or a replay of
+        // what came already: the stream is intact, so only this chunk goes.
+        if chunk.sequence > 0 && want.is_some_and(|w| chunk.sequence < w) {
+            let n: u64 = chunk.envs.iter().map(|e| e.steps.len() as u64).sum();
+            self.counts.dropped_replayed += n;
+            return n;
+        }
+        if let Some(want) = want
             && chunk.sequence != want
         {
             tracing::warn!(actor, got = chunk.sequence, want, "sequence gap: dropping the actor's partial rollout");
-            dropped += self.drop_actor(&actor);
+            let n = self.drop_actor(&actor);
+            self.counts.dropped_gap += n;
+            dropped += n;
         }
-        self.next_sequence.insert(actor.clone(), chunk.sequence + 1);
+        self.next_sequence.insert(actor.clone(), chunk.sequence.saturating_add(1));
+        let mut stale = 0;
         for env in chunk.envs {
             let buf = self.streams.entry((actor.clone(), env.env_index)).or_default();
             for s in env.steps {
@@ -453,13 +608,15 @@ impl Learner<'_> {
                 if fresh {
                     buf.steps.push(s);
                 } else {
-                    dropped += 1;
+                    stale += 1;
                 }
             }
             buf.last_value = env.last_value;
         }
-        if dropped > 0 {
-            tracing::debug!(actor, dropped, version, "dropped samples of another policy version");
+        self.counts.dropped_stale += stale;
+        dropped += stale;
+        if stale > 0 {
+            tracing::debug!(actor, stale, version, "dropped samples of another policy version");
         }
         if chunk.rollout_end {
             self.done.insert(actor);
@@ -518,6 +675,8 @@ impl Learner<'_> {
             updates: p.updates,
             episodes: p.episodes,
             config: self.config_toml.to_string(),
+            rng: Some(self.rng.0),
+            window: Some(self.window.clone()),
         };
         checkpoint::save(self.run_dir, &self.policy, adam, &state)
     }
@@ -531,7 +690,9 @@ pub fn default_run_dir(run: &RunId) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use segdoom_proto::v1::EnvSteps;
+    use segdoom_proto::v1::{EnvSteps, RolloutChunk};
+
+    const KEY: &str = "segdoom/r/rollout/a";
 
     fn chunk(actor: &str, sequence: u64, versions: &[u64], rollout_end: bool) -> Vec<u8> {
         let steps =
@@ -547,48 +708,141 @@ mod tests {
         .encode_to_vec()
     }
 
+    fn learner(config: &'static LearnerConfig, run_dir: &'static Path, state: &State) -> Learner<'static> {
+        let spec: &'static NetworkSpec = Box::leak(Box::new(NetworkSpec::mlp(4, 2)));
+        let run: &'static RunId = Box::leak(Box::new(RunId::new("r").unwrap()));
+        let job = Job { config, config_toml: "", spec, run, run_dir, resume: false };
+        Learner::new(&job, Policy::new(spec.clone(), tch::Device::Cpu, config.seed).unwrap(), state)
+    }
+
     #[test]
     fn stale_samples_gaps_and_garbage_are_dropped_and_counted() {
-        let spec = NetworkSpec::mlp(4, 2);
-        let run = RunId::new("r").unwrap();
-        let dir = std::path::PathBuf::from("/nonexistent");
-        let make = |config: &'static LearnerConfig| Learner {
-            config,
-            config_toml: "",
-            spec: Box::leak(Box::new(spec.clone())),
-            run: Box::leak(Box::new(run.clone())),
-            run_dir: Box::leak(Box::new(dir.clone())),
-            policy: Policy::new(spec.clone(), tch::Device::Cpu, 0).unwrap(),
-            rng: SplitMix64(0),
-            streams: BTreeMap::new(),
-            next_sequence: HashMap::new(),
-            done: BTreeSet::new(),
-            window: EpisodeWindow::default(),
-        };
+        let nowhere = Path::new("/nonexistent");
         let sync: &'static LearnerConfig = Box::leak(Box::default());
-        let mut l = make(sync);
-        assert_eq!(l.accept(b"\x0f garbage", 3), 0, "malformed: nothing to count, nothing kept");
+        let mut l = learner(sync, nowhere, &State::default());
+        let live: BTreeSet<String> = ["a".to_string(), "b".to_string()].into();
+        assert_eq!(l.accept(KEY, b"\x0f garbage", 3, &live), 0, "malformed: nothing to count, nothing kept");
+        assert_eq!(l.counts.rejected[&Reason::Malformed], 1);
         // Version 3 acts now: in sync mode only its samples are kept.
-        assert_eq!(l.accept(&chunk("a", 0, &[3, 3, 2], false), 3), 1);
+        assert_eq!(l.accept(KEY, &chunk("a", 0, &[3, 3, 2], false), 3, &live), 1);
         assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 2);
         // Sequence 1 never arrives: the partial rollout goes, never spliced.
-        assert_eq!(l.accept(&chunk("a", 2, &[3], true), 3), 2);
+        assert_eq!(l.accept(KEY, &chunk("a", 2, &[3], true), 3, &live), 2);
+        assert_eq!((l.counts.dropped_stale, l.counts.dropped_gap), (1, 2));
+        // Sequence 1 again (a replay): only it goes, the stream stays.
+        assert_eq!(l.accept(KEY, &chunk("a", 1, &[3, 3], false), 3, &live), 2);
+        assert_eq!(l.counts.dropped_replayed, 2);
+        assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 1);
         assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 1);
         assert!(l.done.contains("a"));
-        // Another run's chunk is dropped whole.
+        // Another run's chunk, and a chunk naming another actor than its key,
+        // are refused whole.
         let mut other = segdoom_proto::decode::<RolloutChunk>(&chunk("b", 0, &[3, 3], false)).unwrap();
         other.run_id = "x".into();
-        assert_eq!(l.accept(&other.encode_to_vec(), 3), 2);
+        assert_eq!(l.accept("segdoom/r/rollout/b", &other.encode_to_vec(), 3, &live), 0);
+        assert_eq!(l.accept(KEY, &chunk("b", 0, &[3], false), 3, &live), 0, "b's chunk on a's key");
+        assert_eq!(l.accept("segdoom/r/rollout", &chunk("a", 3, &[3], false), 3, &live), 0, "no actor in the key");
+        assert_eq!(l.counts.rejected[&Reason::OtherRun], 1);
+        assert_eq!(l.counts.rejected[&Reason::WrongActor], 2);
+        assert_eq!(l.accept("segdoom/r/rollout/c", &chunk("c", 0, &[3], true), 3, &live), 0, "c is not live");
+        assert_eq!(l.counts.rejected[&Reason::NotLive], 1);
+        // A poisoned step is refused with its chunk and counted.
+        let mut nan = segdoom_proto::decode::<RolloutChunk>(&chunk("a", 3, &[3], false)).unwrap();
+        nan.envs[0].steps[0].reward = f32::NAN;
+        assert_eq!(l.accept(KEY, &nan.encode_to_vec(), 3, &live), 0);
+        assert_eq!(l.counts.rejected[&Reason::NonFinite], 1);
         let (rollout, samples, lag) = l.rollout(3).unwrap();
         assert_eq!((rollout.len(), samples, lag), (1, 1, 0.0));
 
         let lagged: &'static LearnerConfig =
             Box::leak(Box::new(LearnerConfig { mode: Mode::Async, max_policy_lag: 1, ..LearnerConfig::default() }));
-        let mut l = make(lagged);
-        assert_eq!(l.accept(&chunk("a", 0, &[5, 4, 3, 6], false), 5), 2, "too old (3) and not yet published (6)");
+        let mut l = learner(lagged, nowhere, &State::default());
         let live: BTreeSet<String> = ["a".to_string()].into();
+        assert_eq!(
+            l.accept(KEY, &chunk("a", 0, &[5, 4, 3, 6], false), 5, &live),
+            2,
+            "too old (3) and not yet published (6)"
+        );
         assert!(!l.async_ready(&live), "2 of n_steps samples");
         let (_, samples, lag) = l.rollout(5).unwrap();
         assert_eq!((samples, lag), (2, 0.5));
+    }
+
+    /// The recorded stream of rollout `k` (acted on by version `k + 1`).
+    fn recorded(k: u64, n_steps: u32) -> Vec<u8> {
+        let mut rng = SplitMix64(k);
+        let mut unit = move || (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
+        let steps = (0..n_steps)
+            .map(|t| Step {
+                vector_obs: (0..4).map(|_| unit() * 2.0 - 1.0).collect(),
+                action: u32::from(unit() < 0.5),
+                reward: unit(),
+                log_prob: -0.69,
+                value: unit() - 0.5,
+                terminated: t == n_steps / 2,
+                episode_start: t == 0 || t == n_steps / 2 + 1,
+                policy_version: k + 1,
+                ..Step::default()
+            })
+            .collect();
+        RolloutChunk {
+            actor_id: "a".into(),
+            run_id: "r".into(),
+            sequence: k,
+            policy_version: k + 1,
+            envs: vec![EnvSteps { env_index: 0, steps, last_value: 0.25, ..EnvSteps::default() }],
+            rollout_end: true,
+        }
+        .encode_to_vec()
+    }
+
+    fn progress_of(s: &State) -> Progress {
+        Progress { version: s.version, steps: s.steps, updates: s.updates, episodes: s.episodes, ..Progress::default() }
+    }
+
+    /// N updates, a checkpoint, a new learner resuming from it and N more
+    /// updates give the weights of 2N updates in one go, bit for bit.
+    #[test]
+    fn a_resumed_learner_trains_bit_for_bit_as_an_uninterrupted_one() {
+        let config: &'static LearnerConfig = Box::leak(Box::new(LearnerConfig {
+            ppo: PpoConfig { n_steps: 32, batch_size: 8, n_epochs: 2, ..PpoConfig::default() },
+            seed: 5,
+            ..LearnerConfig::default()
+        }));
+        let n = 3;
+        let dev = tch::Device::Cpu;
+        let train = |l: &mut Learner<'_>, adam: &mut Adam, p: &mut Progress, rollouts: std::ops::Range<u64>| {
+            for k in rollouts {
+                let live = ["a".to_string()].into();
+                assert_eq!(l.accept(KEY, &recorded(k, config.ppo.n_steps), p.version, &live), 0);
+                l.window.push(&EpisodeSummary { total_reward: k as f32, length: 9, ..EpisodeSummary::default() });
+                assert!(l.train(adam, p, dev).unwrap());
+            }
+        };
+        let first = State { version: 1, ..State::default() };
+        let tmp = tempfile::tempdir().unwrap();
+        let dir: &'static Path = Box::leak(tmp.path().to_path_buf().into_boxed_path());
+
+        let mut whole = learner(config, dir, &first);
+        let (mut adam, mut p) = (Adam::new(config.ppo.learning_rate), progress_of(&first));
+        train(&mut whole, &mut adam, &mut p, 0..2 * n);
+
+        let mut before = learner(config, dir, &first);
+        let (mut adam, mut q) = (Adam::new(config.ppo.learning_rate), progress_of(&first));
+        train(&mut before, &mut adam, &mut q, 0..n);
+        before.save(&adam, &q).unwrap();
+        let (policy, mut adam, state) = checkpoint::load(dir, dev).unwrap();
+        let mut after = learner(config, dir, &state);
+        after.policy = policy;
+        let mut q = progress_of(&state);
+        train(&mut after, &mut adam, &mut q, n..2 * n);
+
+        assert_eq!((q.version, q.updates, q.steps), (p.version, p.updates, p.steps));
+        assert_eq!(after.window, whole.window, "the episode window survives");
+        assert_eq!(after.rng.0, whole.rng.0);
+        let theirs = whole.policy.var_store().variables();
+        for (k, v) in after.policy.var_store().variables() {
+            assert!(v.equal(&theirs[&k]), "{k} differs after resuming");
+        }
     }
 }

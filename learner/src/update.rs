@@ -18,7 +18,7 @@ use tch::Device;
 use crate::Result;
 use crate::buffer::Rollout;
 use crate::gae::explained_variance;
-use crate::ppo::{PpoConfig, StepStats, step, trainable};
+use crate::ppo::{PpoConfig, StepStats, Stepped, step, trainable};
 use segdoom_torchkit::adam::Adam;
 
 /// What an update did.
@@ -28,6 +28,8 @@ pub struct UpdateStats {
     pub mean: StepStats,
     /// Gradient steps taken.
     pub gradient_steps: u32,
+    /// Gradient steps skipped for a non-finite loss or gradient.
+    pub skipped_non_finite: u32,
     /// Explained variance of the behaviour values for the returns.
     pub explained_variance: f64,
     /// The learning rate used.
@@ -97,7 +99,7 @@ pub fn update(
     }
     let kind = policy.input_kind();
     let mut sum = StepStats::default();
-    let mut count = 0u32;
+    let (mut count, mut skipped) = (0u32, 0u32);
     let (mut waited, mut busy) = (0.0, 0.0);
     let decode = |idx: &[usize]| {
         let t = Instant::now();
@@ -120,7 +122,14 @@ pub fn update(
             let Some((mb, took)) = decoded.next() else { return Ok(()) };
             waited += t.elapsed().as_secs_f64();
             busy += took;
-            let Some(s) = step(policy, adam, &params, &mb?, config, clip)? else { return Ok(()) };
+            let s = match step(policy, adam, &params, &mb?, config, clip)? {
+                Stepped::Took(s) => s,
+                Stepped::NonFinite => {
+                    skipped += 1;
+                    continue;
+                }
+                Stepped::KlStop => return Ok(()),
+            };
             sum.policy_gradient_loss += s.policy_gradient_loss;
             sum.value_loss += s.value_loss;
             sum.entropy_loss += s.entropy_loss;
@@ -142,6 +151,7 @@ pub fn update(
     Ok(UpdateStats {
         mean,
         gradient_steps: count,
+        skipped_non_finite: skipped,
         explained_variance: explained_variance(&rollout.values, &rollout.returns),
         learning_rate: lr,
         clip_range: clip,

@@ -361,6 +361,14 @@ impl Policy {
         self.cnn.is_some()
     }
 
+    /// True when every variable (weights and batch-norm statistics) is
+    /// finite: what a learner may publish and an actor may act with.
+    pub fn is_finite(&self) -> bool {
+        tch::no_grad(|| {
+            self.vs.variables().values().all(|v| !v.is_floating_point() || v.isfinite().all().int64_value(&[]) != 0)
+        })
+    }
+
     /// The device the variables live on.
     pub fn device(&self) -> Device {
         self.vs.device()

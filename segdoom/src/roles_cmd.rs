@@ -134,7 +134,10 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     let run_dir = args.dir.run_dir.clone().unwrap_or_else(|| segdoom_learner::service::default_run_dir(&run));
     let toml = segdoom_cluster::launch::prepare_run_dir(&loaded, &run_dir, args.dir.resume)?;
     let role = segdoom_cluster::role::learner(&loaded.config, toml, run_dir.clone(), args.dir.resume)?;
-    let bus = args.run.bus(&loaded.config);
+    let mut bus = args.run.bus(&loaded.config);
+    // zenoh drops what is far beyond the learner's limit before it fills
+    // memory; up to twice the limit arrives, to be refused and counted.
+    bus.max_message_bytes = Some((loaded.config.learner.max_message_mib as usize) << 21);
     let runtime = runtime()?;
     let progress = runtime.block_on(async {
         let session = bus.open_patiently(BUS_PATIENCE).await?;

@@ -18,3 +18,9 @@ pub fn temporary_path(path: &Path) -> PathBuf {
     tmp.push(".tmp");
     tmp.into()
 }
+
+/// The 64-bit FNV-1a hash of `bytes`: stable across builds and platforms
+/// (std's hasher is not), for checkpoint manifests and seeds derived from ids.
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
+}

@@ -1,0 +1,214 @@
+//! A hostile bus: while `segdoom train` runs a 2-actor CartPole run, a
+//! foreign zenoh session connected to its router puts malformed, oversized,
+//! wrong-run, wrong-network, NaN-laden, out-of-range, replayed and
+//! unannounced messages on the run's rollout, episode, weights and stats
+//! keys, and answers `weights/latest` with a rogue policy of version
+//! u64::MAX. The run trains on: no role exits, versions keep rising, the
+//! weights stay finite, and `segdoom status` shows every refusal counted
+//! under its reason. (The rogue starts once the actors act with the
+//! learner's weights: without TLS, an actor that joins while an impostor
+//! answers `weights/latest` cannot tell the two apart; see the README's
+//! trust model.)
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use common::{bin, free_endpoint, text, wait_for_role};
+use prost::Message;
+use segdoom_common::bus::BusArgs;
+use segdoom_policy::{NetworkSpec, Policy};
+use segdoom_proto::v1::{EncodedFrame, EnvSteps, EpisodeSummary, RolloutChunk, Step};
+use zenoh::Wait;
+
+const RUN: &str = "hostile";
+
+/// Kills `segdoom train` if the test ends early (its roles stop when it goes).
+struct Reap(std::process::Child);
+
+impl Drop for Reap {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `(kind, id) -> stats` of the run, as `segdoom status --json` prints it.
+fn status(endpoint: &str) -> BTreeMap<(String, String), BTreeMap<String, f64>> {
+    let out = bin()
+        .args(["status", "--run", RUN, "--mode", "peer", "--connect", endpoint, "--no-multicast-scouting", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    v["roles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            let stats = r["stats"].as_object().unwrap().iter().map(|(k, v)| (k.clone(), v.as_f64().unwrap()));
+            ((r["kind"].as_str().unwrap().into(), r["id"].as_str().unwrap().into()), stats.collect())
+        })
+        .collect()
+}
+
+fn learner_stat(s: &BTreeMap<(String, String), BTreeMap<String, f64>>, key: &str) -> f64 {
+    s.iter().find(|((kind, _), _)| kind == "learner").and_then(|(_, v)| v.get(key).copied()).unwrap_or(0.0)
+}
+
+/// A CartPole chunk from `actor` that `edit` may damage.
+fn chunk(actor: &str, sequence: u64, edit: impl Fn(&mut RolloutChunk)) -> Vec<u8> {
+    let step = Step { vector_obs: vec![0.1; 4], log_prob: -0.7, policy_version: 1, ..Step::default() };
+    let mut c = RolloutChunk {
+        actor_id: actor.into(),
+        run_id: RUN.into(),
+        sequence,
+        envs: vec![EnvSteps { env_index: 0, steps: vec![step; 4], ..EnvSteps::default() }],
+        ..RolloutChunk::default()
+    };
+    edit(&mut c);
+    c.encode_to_vec()
+}
+
+#[test]
+fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = free_endpoint();
+    // The CartPole preset with a 1 MiB message limit, so "oversized" is cheap.
+    let preset = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/cartpole.toml")).unwrap();
+    let config = dir.path().join("run.toml");
+    std::fs::write(&config, preset.replace("[learner]\n", "[learner]\nmax_message_mib = 1\n")).unwrap();
+    let run_dir = dir.path().join("run");
+    let log = std::fs::File::create(dir.path().join("train.log")).unwrap();
+    let train = bin()
+        .args(["train", "--config", config.to_str().unwrap(), "--run", RUN, "--actors", "2"])
+        .args(["--total-steps", "10000000", "--listen", &endpoint, "--run-dir", run_dir.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let mut train = Reap(train);
+    let train_log = || std::fs::read_to_string(dir.path().join("train.log")).unwrap_or_default();
+    wait_for_role(&endpoint, RUN, "learner");
+    wait_for_role(&endpoint, RUN, "actor");
+
+    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let session = runtime.block_on(BusArgs::loopback(Vec::new(), vec![endpoint.clone()]).open()).unwrap();
+    let key = |rest: &str| format!("segdoom/{RUN}/{rest}");
+    // A real chunk to replay later: any after the first of its actor.
+    let rollouts = session.declare_subscriber(key("rollout/*")).wait().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let (replay_key, replay) = loop {
+        assert!(Instant::now() < deadline, "no rollout seen: {}", train_log());
+        let s = rollouts.recv_timeout(Duration::from_secs(1)).unwrap();
+        let Some(s) = s else { continue };
+        let bytes = s.payload().to_bytes().into_owned();
+        if RolloutChunk::decode(bytes.as_slice()).unwrap().sequence > 0 {
+            break (s.key_expr().to_string(), bytes);
+        }
+    };
+    drop(rollouts);
+    let actor = replay_key.rsplit('/').next().unwrap().to_string();
+    // Both actors act with the learner's weights before the impostor comes.
+    let started = Instant::now();
+    let version_at_start = loop {
+        let s = status(&endpoint);
+        let actors: Vec<f64> = s
+            .iter()
+            .filter(|((k, _), _)| k == "actor")
+            .map(|(_, v)| v.get("policy_version").copied().unwrap_or(-1.0))
+            .collect();
+        if actors.len() == 2 && actors.iter().all(|v| *v >= 1.0) {
+            break learner_stat(&s, "policy_version");
+        }
+        assert!(started.elapsed() < Duration::from_secs(60), "actors never got weights: {s:?}");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+
+    let spec = NetworkSpec::mlp(4, 2);
+    let rogue = Policy::new(spec.clone(), tch::Device::Cpu, 666).unwrap().to_weights_message(RUN, u64::MAX).unwrap();
+    let poisoned = {
+        let p = Policy::new(spec, tch::Device::Cpu, 667).unwrap();
+        tch::no_grad(|| {
+            for (_, mut v) in p.var_store().variables() {
+                let _ = v.fill_(f64::NAN);
+            }
+        });
+        p.to_weights_message(RUN, version_at_start as u64 + 1).unwrap()
+    };
+    let answer = rogue.clone();
+    let _impostor = session
+        .declare_queryable(key("weights/latest"))
+        .callback(move |q| {
+            let _ = q.reply(q.key_expr().clone(), answer.clone()).wait();
+        })
+        .wait()
+        .unwrap();
+    let bad_chunks: Vec<(String, Vec<u8>)> = vec![
+        (key(&format!("rollout/{actor}")), b"\x0a\xff\xff\xff not protobuf".to_vec()),
+        (key(&format!("rollout/{actor}")), vec![7u8; 3 << 19]),
+        (key(&format!("rollout/{actor}")), chunk(&actor, 1 << 40, |c| c.run_id = "elsewhere".into())),
+        (key(&format!("rollout/{actor}")), chunk(&actor, 1 << 40, |c| c.envs[0].steps[0].vector_obs = vec![0.0; 9])),
+        (
+            key(&format!("rollout/{actor}")),
+            chunk(&actor, 1 << 40, |c| c.envs[0].steps[1].frames = vec![EncodedFrame::default()]),
+        ),
+        (key(&format!("rollout/{actor}")), chunk(&actor, 1 << 40, |c| c.envs[0].steps[2].reward = f32::NAN)),
+        (key(&format!("rollout/{actor}")), chunk(&actor, 1 << 40, |c| c.envs[0].steps[3].action = 7)),
+        (key(&format!("rollout/{actor}")), chunk("someone-else", 1 << 40, |_| {})),
+        (key("rollout/intruder"), chunk("intruder", 0, |_| {})),
+        (replay_key.clone(), replay),
+        (key(&format!("episode/{actor}")), b"\xff\xff".to_vec()),
+        (
+            key(&format!("episode/{actor}")),
+            EpisodeSummary { run_id: RUN.into(), total_reward: f32::INFINITY, ..EpisodeSummary::default() }
+                .encode_to_vec(),
+        ),
+        (key("weights"), rogue),
+        (key("weights"), poisoned),
+        (key("weights"), b"\x12\x34 not weights".to_vec()),
+        (key("stats/learner"), b"\xff\xff garbage stats".to_vec()),
+    ];
+    let attack = Instant::now();
+    while attack.elapsed() < Duration::from_secs(20) {
+        for (k, bytes) in &bad_chunks {
+            session.put(k.as_str(), bytes.clone()).wait().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        assert!(train.0.try_wait().unwrap().is_none(), "train exited under attack: {}", train_log());
+    }
+    // Give the last puts time to land, then read the counters.
+    std::thread::sleep(Duration::from_secs(3));
+    let s = status(&endpoint);
+    eprintln!("after the attack: {s:#?}");
+    assert_eq!(s.keys().filter(|(k, _)| k == "actor").count(), 2, "an actor left: {s:?}\n{}", train_log());
+    for reason in ["malformed", "too_large", "other_run", "vector", "non_finite", "action", "wrong_actor"] {
+        assert!(learner_stat(&s, &format!("rejected_{reason}")) > 0.0, "nothing counted as {reason}: {s:?}");
+    }
+    assert!(learner_stat(&s, "rejected_not_live") > 0.0, "the intruder's chunks: {s:?}");
+    assert!(learner_stat(&s, "dropped_replayed") > 0.0, "the replayed chunk: {s:?}");
+    for ((kind, id), v) in &s {
+        if kind == "actor" {
+            assert!(v.get("weights_rejected").is_some_and(|n| *n > 0.0), "{id} took every weights message: {v:?}");
+            assert!(v.get("policy_version").is_some_and(|n| *n < 1e12), "{id} acts with the impostor's policy: {v:?}");
+        }
+    }
+    let version = learner_stat(&s, "policy_version");
+    assert!(version > version_at_start + 2.0, "training stalled under attack: v{version_at_start} -> v{version}");
+    // Versions keep rising after the attack too.
+    std::thread::sleep(Duration::from_secs(5));
+    assert!(learner_stat(&status(&endpoint), "policy_version") > version, "no update after the attack");
+    drop(_impostor);
+    runtime.block_on(async { session.close().await }).unwrap();
+
+    // Ctrl-C: the run stops with a checkpoint of finite weights.
+    let _ = std::process::Command::new("kill").args(["-INT", &train.0.id().to_string()]).status();
+    let code = train.0.wait().unwrap();
+    assert!(code.success(), "train: {code:?}\n{}", train_log());
+    let (policy, _, state) = segdoom_learner::checkpoint::load(&run_dir, tch::Device::Cpu).unwrap();
+    assert!(policy.is_finite(), "the checkpoint holds non-finite weights");
+    assert!(state.version as f64 >= version);
+}
