@@ -69,6 +69,14 @@ pub enum Rejected {
         /// The version acting now.
         current: u64,
     },
+    /// More than one learner start ahead: a rogue or corrupt epoch.
+    #[error("epoch {got} is more than one past {current}")]
+    EpochJump {
+        /// The offered epoch.
+        got: u64,
+        /// The epoch acting now.
+        current: u64,
+    },
 }
 
 /// How far past the acting version a `PolicyWeights` may be, once the actor
@@ -85,6 +93,8 @@ pub enum Acting {
         policy: Box<Policy>,
         /// Its version (0 = the seeded initialisation).
         version: u64,
+        /// The learner epoch of its weights (0 = the seeded initialisation).
+        epoch: u64,
         /// Argmax instead of sampling.
         deterministic: bool,
         /// One generator per environment, so what an env samples does not
@@ -111,9 +121,23 @@ impl Acting {
             PolicyKind::Network => {
                 let device = segdoom_policy::parse_device(device).map_err(policy_err)?;
                 let policy = Policy::new(spec.clone(), device, seed).map_err(policy_err)?;
-                Self::Network { policy: Box::new(policy), version: 0, deterministic, seed, rngs: Vec::new() }
+                Self::Network { policy: Box::new(policy), version: 0, epoch: 0, deterministic, seed, rngs: Vec::new() }
             }
         })
+    }
+
+    /// The learner epoch of the weights acting now (0 until weights arrive;
+    /// always 0 when random).
+    pub fn epoch(&self) -> u64 {
+        match self {
+            Self::Network { epoch, .. } => *epoch,
+            Self::Random { .. } => 0,
+        }
+    }
+
+    /// `(epoch, version)` acting now: weights are newer when this is larger.
+    pub fn at(&self) -> (u64, u64) {
+        (self.epoch(), self.version())
     }
 
     /// The version acting now (0 until weights arrive; always 0 when random).
@@ -199,17 +223,24 @@ impl Acting {
     /// network; on any failure the acting network is left untouched.
     /// Returns the new version.
     pub fn apply(&mut self, run: &str, message: &[u8]) -> Result<u64, Rejected> {
-        let Self::Network { policy, version, .. } = self else {
+        let Self::Network { policy, version, epoch, .. } = self else {
             return Ok(0);
         };
         let w: PolicyWeights = segdoom_proto::decode(message).map_err(|e| Rejected::Decode(e.to_string()))?;
         if !w.run_id.is_empty() && w.run_id != run {
             return Err(Rejected::OtherRun(w.run_id));
         }
-        if w.version <= *version {
+        // A restarted learner (its epoch one more) may count versions from
+        // an older checkpoint: any version of the next epoch is newer.
+        let fresh = *version == 0 && *epoch == 0;
+        // Version 0 is the seeded network's; a learner publishes from 1.
+        if w.version == 0 || w.epoch < *epoch || (w.epoch == *epoch && w.version <= *version) {
             return Err(Rejected::Old { got: w.version, current: *version });
         }
-        if *version > 0 && w.version - *version > MAX_VERSION_JUMP {
+        if !fresh && w.epoch > *epoch + 1 {
+            return Err(Rejected::EpochJump { got: w.epoch, current: *epoch });
+        }
+        if !fresh && w.epoch == *epoch && w.version - *version > MAX_VERSION_JUMP {
             return Err(Rejected::Jump { got: w.version, current: *version });
         }
         let wire = w.spec.ok_or_else(|| Rejected::Spec("missing".into()))?;
@@ -225,6 +256,7 @@ impl Acting {
         }
         **policy = fresh;
         *version = w.version;
+        *epoch = w.epoch;
         Ok(w.version)
     }
 }
@@ -261,7 +293,7 @@ mod tests {
     use prost::Message;
 
     fn weights(run: &str, version: u64, policy: &Policy) -> Vec<u8> {
-        policy.to_weights_message(run, version).unwrap()
+        policy.to_weights_message(run, version, 1).unwrap()
     }
 
     #[test]
@@ -296,8 +328,15 @@ mod tests {
         assert_eq!(acting.values(&[&obs]).unwrap(), Vec::<f32>::try_from(want).unwrap());
         assert!(matches!(acting.apply("r", &weights("r", 3, &trained)), Err(Rejected::Old { .. })), "replays");
         let rogue = weights("r", u64::MAX, &trained);
+        let restarted = |version: u64, epoch: u64| trained.to_weights_message("r", version, epoch).unwrap();
         assert!(matches!(acting.apply("r", &rogue), Err(Rejected::Jump { .. })), "no lock-out by u64::MAX");
         assert_eq!(acting.apply("r", &weights("r", 3 + MAX_VERSION_JUMP, &trained)), Ok(3 + MAX_VERSION_JUMP));
+        // A learner restarted from an older checkpoint: epoch 2, version 2.
+        assert_eq!(acting.apply("r", &restarted(2, 2)), Ok(2));
+        assert_eq!(acting.at(), (2, 2));
+        assert!(matches!(acting.apply("r", &restarted(50, 1)), Err(Rejected::Old { .. })), "the dead learner's");
+        assert!(matches!(acting.apply("r", &restarted(3, 4)), Err(Rejected::EpochJump { got: 4, current: 2 })));
+        assert_eq!(acting.apply("r", &restarted(3, 2)), Ok(3));
     }
 
     #[test]

@@ -172,6 +172,8 @@ pub struct ActorReport {
     pub weights_rejected: u64,
     /// The policy version acting at the end.
     pub policy_version: u64,
+    /// The learner epoch of the weights acting at the end.
+    pub epoch: u64,
 }
 
 impl ActorReport {
@@ -203,8 +205,9 @@ impl WeightsSlot {
 struct EnvState {
     /// The observation to act on next (while not in flight).
     obs: EnvObs,
-    /// In flight: the observation acted on, the choice and the acting version.
-    acted: Option<(EnvObs, Choice, u64)>,
+    /// In flight: the observation acted on, the choice and the acting
+    /// `(epoch, version)`.
+    acted: Option<(EnvObs, Choice, (u64, u64))>,
     /// When the step in flight was handed over (None once given up on).
     dispatched: Option<Instant>,
     /// Steps not yet published.
@@ -241,6 +244,8 @@ struct ActorLoop<'a> {
     states: Vec<EnvState>,
     sequence: u64,
     chunk_version: u64,
+    /// The learner epoch of every unpublished step: a chunk never mixes two.
+    chunk_epoch: u64,
     report: ActorReport,
 }
 
@@ -308,10 +313,10 @@ pub fn run(
             seed = config.seed,
             "acting with the seeded initial network (policy version 0) until weights arrive"
         );
-        match query_latest(session, &run, Duration::from_millis(config.weights_query_ms), None)? {
+        match query_latest(session, &run, Duration::from_millis(config.weights_query_ms), (0, 0))?.first() {
             Some(latest) => {
                 tracing::info!("the learner has weights: catching up");
-                slot.put(latest);
+                slot.put(latest.clone());
             }
             None => tracing::info!("no learner answered weights/latest; waiting for weights on the bus"),
         }
@@ -342,9 +347,11 @@ pub fn run(
         states,
         sequence: 0,
         chunk_version: 0,
+        chunk_epoch: 0,
         report: ActorReport::default(),
     };
     actor.chunk_version = actor.acting.version();
+    actor.chunk_epoch = actor.acting.epoch();
     actor.run(&slot, max_steps, shutdown)
 }
 
@@ -361,10 +368,10 @@ impl ActorLoop<'_> {
         let mut first_ready: Option<Instant> = Some(Instant::now());
         let sync = self.config.rollout_steps.map(u64::from);
         let mut rollout_target = sync;
-        if sync.is_some() && !self.wait_for_newer(slot, 0, shutdown)? {
+        if sync.is_some() && !self.wait_for_newer(slot, (0, 0), shutdown)? {
             return Ok(self.report);
         }
-        let mut rollout_version = self.acting.version();
+        let mut rollout_at = self.acting.at();
         loop {
             if let Some(bytes) = slot.take() {
                 self.apply_weights(&bytes);
@@ -383,10 +390,10 @@ impl ActorLoop<'_> {
                 {
                     // The rollout is complete: hand it over, wait for the update.
                     self.publish_chunk(true)?;
-                    if !self.wait_for_newer(slot, rollout_version, shutdown)? {
+                    if !self.wait_for_newer(slot, rollout_at, shutdown)? {
                         break;
                     }
-                    rollout_version = self.acting.version();
+                    rollout_at = self.acting.at();
                     rollout_target = Some(t + n);
                     first_ready = Some(Instant::now());
                     continue;
@@ -461,22 +468,32 @@ impl ActorLoop<'_> {
 
     /// One batched choice for the ready environments, which then step.
     fn act(&mut self, ready: &[usize]) -> Result<()> {
-        let version = self.acting.version();
+        let at = self.acting.at();
         let refs: Vec<&EnvObs> = ready.iter().map(|&i| &self.states[i].obs).collect();
         let choices = self.acting.act(ready, &refs)?;
         for (&i, choice) in ready.iter().zip(choices) {
             self.envs.dispatch(i, choice.action)?;
             self.states[i].dispatched = Some(Instant::now());
             let obs = std::mem::take(&mut self.states[i].obs);
-            self.states[i].acted = Some((obs, choice, version));
+            self.states[i].acted = Some((obs, choice, at));
         }
         Ok(())
     }
 
     fn finish_step(&mut self, i: usize, outcome: Outcome) -> Result<()> {
+        // A step of a new learner epoch (the learner restarted): the steps
+        // of the old one go out first, in a chunk of their own.
+        if let Some(&(_, _, (epoch, _))) = self.states[i].acted.as_ref()
+            && epoch != self.chunk_epoch
+        {
+            if self.states.iter().any(|s| !s.pending.is_empty()) {
+                self.publish_chunk(false)?;
+            }
+            self.chunk_epoch = epoch;
+        }
         let state = &mut self.states[i];
         state.dispatched = None;
-        let Some((acted_on, choice, version)) = state.acted.take() else {
+        let Some((acted_on, choice, (_, version))) = state.acted.take() else {
             return Err(Error::Config(format!("environment {i} answered without an action")));
         };
         state.steps += 1;
@@ -543,13 +560,14 @@ impl ActorLoop<'_> {
         Ok(())
     }
 
-    /// Waits until weights newer than `version` act (asking
+    /// Waits until weights newer than `at` (`(epoch, version)`) act (asking
     /// `weights/latest` again every second, in case a publication was missed);
     /// false on shutdown.
-    fn wait_for_newer(&mut self, slot: &WeightsSlot, version: u64, shutdown: &Shutdown) -> Result<bool> {
+    fn wait_for_newer(&mut self, slot: &WeightsSlot, at: (u64, u64), shutdown: &Shutdown) -> Result<bool> {
         let mut asked = Instant::now();
         let mut logged = Instant::now();
-        while self.acting.version() <= version {
+        let version = at.1;
+        while self.acting.at() <= at {
             if shutdown.is_triggered() {
                 return Ok(false);
             }
@@ -559,9 +577,13 @@ impl ActorLoop<'_> {
             }
             if asked.elapsed() > Duration::from_secs(1) {
                 asked = Instant::now();
-                let current = Some(self.acting.version());
-                if let Some(latest) = query_latest(self.session, &self.run, Duration::from_millis(500), current)? {
-                    slot.put(latest);
+                // Newest first; one that does not apply (an impostor's
+                // u64::MAX, say) must not hide the learner's.
+                for latest in query_latest(self.session, &self.run, Duration::from_millis(500), self.acting.at())? {
+                    self.apply_weights(&latest);
+                    if self.acting.at() > at {
+                        break;
+                    }
                 }
             }
             if logged.elapsed() > Duration::from_secs(30) {
@@ -601,6 +623,7 @@ impl ActorLoop<'_> {
             policy_version: self.chunk_version,
             envs,
             rollout_end,
+            epoch: self.chunk_epoch,
         };
         let bytes = chunk.encode_to_vec();
         self.report.rollout_bytes += bytes.len() as u64;
@@ -612,6 +635,7 @@ impl ActorLoop<'_> {
 
     fn publish_stats(&mut self, log: bool) -> Result<()> {
         self.report.policy_version = self.acting.version();
+        self.report.epoch = self.acting.epoch();
         let r = &self.report;
         self.out.stats.publish_stats(component_stats(&self.id, r).encode_to_vec()).map_err(bus_err)?;
         if log {
@@ -692,33 +716,34 @@ fn component_stats(id: &ComponentId, r: &ActorReport) -> ComponentStats {
         ("episodes_dropped", r.episodes_dropped as f64),
         ("weights_rejected", r.weights_rejected as f64),
         ("policy_version", r.policy_version as f64),
+        ("epoch", r.epoch as f64),
     ];
     ComponentStats::now(id.as_str(), ComponentKind::Actor.as_str(), &values)
 }
 
-/// Asks `segdoom/<run>/weights/latest`; returns the newest reply's bytes,
-/// if it is newer than `newer_than` (undecodable replies count as version 0,
-/// so with `None` they are still offered and their rejection is logged).
+/// Asks `segdoom/<run>/weights/latest`; returns the replies newer than
+/// `newer_than` (`(epoch, version)`), newest first (undecodable ones count as
+/// `(0, 0)`, so at the start they are still offered and their rejection is
+/// logged).
 fn query_latest(
     session: &zenoh::Session,
     run: &RunId,
     timeout: Duration,
-    newer_than: Option<u64>,
-) -> Result<Option<Vec<u8>>> {
+    newer_than: (u64, u64),
+) -> Result<Vec<Vec<u8>>> {
     let replies = session.get(keys::weights_latest(run).map_err(bus_err)?).timeout(timeout).wait().map_err(bus_err)?;
-    let mut best: Option<(u64, Vec<u8>)> = None;
+    let mut found: Vec<((u64, u64), Vec<u8>)> = Vec::new();
     while let Ok(reply) = replies.recv() {
         let Ok(sample) = reply.result() else { continue };
         let bytes = sample.payload().to_bytes().into_owned();
-        let version = segdoom_proto::decode::<PolicyWeights>(&bytes).map_or(0, |w| w.version);
-        if newer_than.is_some_and(|v| version <= v) {
+        let at = segdoom_proto::decode::<PolicyWeights>(&bytes).map_or((0, 0), |w| (w.epoch, w.version));
+        if newer_than != (0, 0) && at <= newer_than {
             continue;
         }
-        if best.as_ref().is_none_or(|(v, _)| version >= *v) {
-            best = Some((version, bytes));
-        }
+        found.push((at, bytes));
     }
-    Ok(best.map(|(_, b)| b))
+    found.sort_by(|a, b| b.0.cmp(&a.0));
+    Ok(found.into_iter().map(|(_, b)| b).collect())
 }
 
 #[cfg(test)]

@@ -114,7 +114,7 @@ pub fn evaluate(job: &EvalJob<'_>, session: &zenoh::Session, shutdown: &Shutdown
             tracing::info!(version = state.version, steps = state.steps, "evaluating the checkpoint");
             let served = Latest::declare(session, keys::weights(&run)?, keys::weights_latest(&run)?)
                 .map_err(bus("cannot serve the checkpoint's weights"))?;
-            served.put(policy.to_weights_message(run.as_str(), state.version)?).map_err(bus("weights"))?;
+            served.put(policy.to_weights_message(run.as_str(), state.version, state.epoch)?).map_err(bus("weights"))?;
             Some(served)
         }
         None => None,

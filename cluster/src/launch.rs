@@ -123,6 +123,80 @@ impl Role {
     }
 }
 
+/// An actor process of the launcher, restarted with backoff when it dies:
+/// 1, 2, 4 s after deaths within [`QUICK_DEATH`] of a start, and given up on
+/// after [`MAX_QUICK_DEATHS`] of those in a row (an actor that cannot start
+/// will not start next time either); one that ran longer is restarted after
+/// 1 s, however often.
+struct ActorSlot {
+    name: String,
+    args: Vec<String>,
+    role: Option<Role>,
+    started: Instant,
+    /// Deaths in a row soon after starting.
+    quick_deaths: u32,
+    /// When to start it again.
+    restart_at: Option<Instant>,
+    given_up: bool,
+}
+
+/// A death this soon after a start counts toward giving up.
+const QUICK_DEATH: Duration = Duration::from_secs(20);
+/// Quick deaths in a row before the launcher gives up on an actor.
+const MAX_QUICK_DEATHS: u32 = 3;
+
+impl ActorSlot {
+    fn start(name: String, args: Vec<String>, bar: &ProgressBar) -> Result<Self> {
+        let role = Role::spawn(&name, &args, bar)?;
+        Ok(Self {
+            name,
+            args,
+            role: Some(role),
+            started: Instant::now(),
+            quick_deaths: 0,
+            restart_at: None,
+            given_up: false,
+        })
+    }
+
+    /// Notices a death and schedules the restart, or restarts when due.
+    fn tend(&mut self, bar: &ProgressBar) {
+        if let Some(role) = &mut self.role
+            && let Ok(Some(status)) = role.child.try_wait()
+        {
+            self.role = None;
+            self.quick_deaths = if self.started.elapsed() < QUICK_DEATH { self.quick_deaths + 1 } else { 1 };
+            if self.quick_deaths > MAX_QUICK_DEATHS {
+                tracing::error!(
+                    actor = self.name,
+                    %status,
+                    "died {} times in a row within {} s of starting: not restarting it",
+                    self.quick_deaths,
+                    QUICK_DEATH.as_secs()
+                );
+                self.given_up = true;
+                return;
+            }
+            let backoff = Duration::from_secs(1 << (self.quick_deaths - 1).min(5));
+            tracing::warn!(actor = self.name, %status, "exited: restarting it in {} s", backoff.as_secs());
+            self.restart_at = Some(Instant::now() + backoff);
+        }
+        if self.restart_at.is_some_and(|t| Instant::now() >= t) {
+            self.restart_at = None;
+            match Role::spawn(&self.name, &self.args, bar) {
+                Ok(role) => {
+                    self.role = Some(role);
+                    self.started = Instant::now();
+                }
+                Err(e) => {
+                    tracing::error!(actor = self.name, error = %e, "cannot restart it");
+                    self.given_up = true;
+                }
+            }
+        }
+    }
+}
+
 /// The endpoint children connect to: the router's first listener, with an
 /// unspecified address (`0.0.0.0`, `[::]`) made loopback.
 fn child_endpoint(listen: &str) -> String {
@@ -288,7 +362,7 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
         let mut args: Vec<String> = vec!["actor".into()];
         args.extend(common.iter().cloned());
         args.extend(["--id".into(), name.clone()]);
-        match Role::spawn(&name, &args, &bar) {
+        match ActorSlot::start(name, args, &bar) {
             Ok(a) => actors.push(a),
             Err(e) => {
                 learner.ask_to_stop();
@@ -323,10 +397,14 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
             stopping = true;
             learner.ask_to_stop();
         }
-        // With every actor gone the learner would wait for rollouts forever
-        // (restarting actors is the fault-tolerance work's): stop with a
-        // checkpoint and say so.
-        if !stopping && actors.iter_mut().all(|a| matches!(a.child.try_wait(), Ok(Some(_)))) {
+        if !stopping {
+            for a in &mut actors {
+                a.tend(&bar);
+            }
+        }
+        // With every actor given up on, the learner would wait for rollouts
+        // forever: stop with a checkpoint and say so.
+        if !stopping && actors.iter().all(|a| a.given_up) {
             tracing::error!("every actor process exited (their messages are above): stopping the learner");
             stopping = true;
             actors_died = true;
@@ -339,10 +417,11 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
         }
     };
     bar.finish_and_clear();
-    for a in &mut actors {
+    let mut running: Vec<Role> = actors.into_iter().filter_map(|a| a.role).collect();
+    for a in &mut running {
         a.ask_to_stop();
     }
-    for a in actors {
+    for a in running {
         a.wait(Duration::from_secs(30));
     }
     if let Some(st) = latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take() {

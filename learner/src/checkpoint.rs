@@ -48,6 +48,9 @@ pub struct State {
     /// The last 100 episodes behind `rollout/ep_rew_mean`.
     #[serde(default)]
     pub window: Option<EpisodeWindow>,
+    /// The epoch of the learner that saved it; the next start is one more.
+    #[serde(default)]
+    pub epoch: u64,
 }
 
 /// The checkpoint directory of a run: the latest complete checkpoint.
@@ -83,8 +86,8 @@ thread_local! {
 }
 
 /// Failpoints: the I/O steps of [`save`] are numbered from 1; with
-/// `SEGDOOM_CHECKPOINT_FAILPOINT=N` the process exits at step N, as a crash
-/// there would (`scripts/faults` kills a learner at every step this way).
+/// `SEGDOOM_CHECKPOINT_FAILPOINT=N` the process exits (code 86) at step N,
+/// as a crash there would, to try a real learner at every step.
 /// Tests in this crate set `FAIL_AT` instead, and `save` returns an error.
 fn failpoint() -> Result<()> {
     let n = STEP.with(|s| {

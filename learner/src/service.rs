@@ -12,6 +12,14 @@
 //! is on-policy. Rollouts are kept per actor and environment, so GAE never
 //! runs across two streams; a gap in an actor's sequence numbers drops that
 //! actor's partial rollout (counted), never splices it.
+//!
+//! Nothing from the bus is trusted: a chunk is kept only from a live actor,
+//! once [`check_chunk`] passed it whole against the run and its network;
+//! everything refused or dropped is counted by reason in the learner's
+//! `ComponentStats`. Each start of the learner is a new epoch (its
+//! checkpoint's plus one), carried in its weights; it trains only on chunks
+//! of its own epoch, so actors of a learner that died and restarted go on
+//! without being told.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
@@ -268,8 +276,11 @@ pub fn run(
 
     let mut metrics = Metrics::create(run_dir)?;
     let mut learner = Learner::new(&job, policy, &state);
+    let epoch = learner.epoch;
+    tracing::info!(epoch, "learner epoch (one more than its checkpoint's)");
     let publish = |policy: &Policy, version: u64| -> Result<()> {
-        let bytes = policy.to_weights_message(run.as_str(), version).map_err(|e| Error::Config(e.to_string()))?;
+        let bytes =
+            policy.to_weights_message(run.as_str(), version, epoch).map_err(|e| Error::Config(e.to_string()))?;
         weights.put(bytes).map_err(bus_err)
     };
     publish(&learner.policy, progress.version)?;
@@ -355,6 +366,7 @@ const STATS_INTERVAL: Duration = Duration::from_secs(2);
 /// train`'s progress bar show.
 fn stats_message(id: &ComponentId, p: &Progress, c: &Counts, samples_per_second: f64, live_actors: usize) -> Vec<u8> {
     let mut values = vec![
+        ("epoch", c.epoch as f64),
         ("policy_version", p.version as f64),
         ("updates", p.updates as f64),
         ("steps", p.steps as f64),
@@ -376,6 +388,7 @@ fn stats_message(id: &ComponentId, p: &Progress, c: &Counts, samples_per_second:
         ("dropped_left", c.dropped_left as f64),
         ("dropped_small", c.dropped_small as f64),
         ("dropped_replayed", c.dropped_replayed as f64),
+        ("dropped_epoch", c.dropped_epoch as f64),
         ("skipped_steps", c.skipped_steps as f64),
         ("rolled_back", c.rolled_back as f64),
     ]);
@@ -395,6 +408,9 @@ struct Learner<'a> {
     /// Actors whose rollout for the current version is complete.
     done: BTreeSet<String>,
     window: EpisodeWindow,
+    /// This learner's epoch: its checkpoint's plus one. Only samples acted
+    /// with its own weights train.
+    epoch: u64,
     /// What chunks from the bus may hold.
     limits: Limits,
     /// Frames decode into this while they are checked.
@@ -417,12 +433,16 @@ struct Counts {
     dropped_small: u64,
     /// Samples of chunks that came again (a sequence number already seen).
     dropped_replayed: u64,
+    /// Samples acted with another learner epoch's weights.
+    dropped_epoch: u64,
     /// Gradient steps skipped for a non-finite loss or gradient.
     skipped_steps: u64,
     /// Updates taken back for leaving non-finite weights.
     rolled_back: u64,
     /// When each reason was last logged.
     logged: HashMap<Reason, Instant>,
+    /// The learner's epoch, for its stats.
+    epoch: u64,
 }
 
 impl Counts {
@@ -503,9 +523,10 @@ impl<'a> Learner<'a> {
             next_sequence: HashMap::new(),
             done: BTreeSet::new(),
             window: state.window.clone().unwrap_or(EpisodeWindow::starting_at(state.episodes)),
+            epoch: state.epoch + 1,
             limits: chunk_limits(config, job.spec, job.run),
             scratch: Vec::new(),
-            counts: Counts::default(),
+            counts: Counts { epoch: state.epoch + 1, ..Counts::default() },
         }
     }
 
@@ -574,6 +595,13 @@ impl<'a> Learner<'a> {
                 return 0;
             }
         };
+        if chunk.epoch != self.epoch {
+            // Acted with a dead learner's weights (or none yet): not this
+            // learner's policy, whatever its version number says.
+            let n: u64 = chunk.envs.iter().map(|e| e.steps.len() as u64).sum();
+            self.counts.dropped_epoch += n;
+            return n;
+        }
         let mut dropped = 0;
         let want = self.next_sequence.get(&actor).copied();
         // Sequence 0 starts an actor's stream (a restarted actor keeps its
@@ -677,6 +705,7 @@ impl<'a> Learner<'a> {
             config: self.config_toml.to_string(),
             rng: Some(self.rng.0),
             window: Some(self.window.clone()),
+            epoch: self.epoch,
         };
         checkpoint::save(self.run_dir, &self.policy, adam, &state)
     }
@@ -704,6 +733,7 @@ mod tests {
             policy_version: versions.first().copied().unwrap_or(0),
             envs: vec![EnvSteps { env_index: 0, steps, ..EnvSteps::default() }],
             rollout_end,
+            epoch: 1,
         }
         .encode_to_vec()
     }
@@ -746,6 +776,11 @@ mod tests {
         assert_eq!(l.counts.rejected[&Reason::WrongActor], 2);
         assert_eq!(l.accept("segdoom/r/rollout/c", &chunk("c", 0, &[3], true), 3, &live), 0, "c is not live");
         assert_eq!(l.counts.rejected[&Reason::NotLive], 1);
+        // Acted with another learner's weights: dropped, the stream untouched.
+        let mut dead = segdoom_proto::decode::<RolloutChunk>(&chunk("a", 3, &[3, 3], true)).unwrap();
+        dead.epoch = 0;
+        assert_eq!(l.accept(KEY, &dead.encode_to_vec(), 3, &live), 2);
+        assert_eq!(l.counts.dropped_epoch, 2);
         // A poisoned step is refused with its chunk and counted.
         let mut nan = segdoom_proto::decode::<RolloutChunk>(&chunk("a", 3, &[3], false)).unwrap();
         nan.envs[0].steps[0].reward = f32::NAN;
@@ -769,7 +804,7 @@ mod tests {
     }
 
     /// The recorded stream of rollout `k` (acted on by version `k + 1`).
-    fn recorded(k: u64, n_steps: u32) -> Vec<u8> {
+    fn recorded(k: u64, n_steps: u32, epoch: u64) -> Vec<u8> {
         let mut rng = SplitMix64(k);
         let mut unit = move || (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
         let steps = (0..n_steps)
@@ -792,6 +827,7 @@ mod tests {
             policy_version: k + 1,
             envs: vec![EnvSteps { env_index: 0, steps, last_value: 0.25, ..EnvSteps::default() }],
             rollout_end: true,
+            epoch,
         }
         .encode_to_vec()
     }
@@ -814,7 +850,7 @@ mod tests {
         let train = |l: &mut Learner<'_>, adam: &mut Adam, p: &mut Progress, rollouts: std::ops::Range<u64>| {
             for k in rollouts {
                 let live = ["a".to_string()].into();
-                assert_eq!(l.accept(KEY, &recorded(k, config.ppo.n_steps), p.version, &live), 0);
+                assert_eq!(l.accept(KEY, &recorded(k, config.ppo.n_steps, l.epoch), p.version, &live), 0);
                 l.window.push(&EpisodeSummary { total_reward: k as f32, length: 9, ..EpisodeSummary::default() });
                 assert!(l.train(adam, p, dev).unwrap());
             }
@@ -833,6 +869,7 @@ mod tests {
         before.save(&adam, &q).unwrap();
         let (policy, mut adam, state) = checkpoint::load(dir, dev).unwrap();
         let mut after = learner(config, dir, &state);
+        assert_eq!((before.epoch, after.epoch), (1, 2), "every start is a new epoch");
         after.policy = policy;
         let mut q = progress_of(&state);
         train(&mut after, &mut adam, &mut q, n..2 * n);

@@ -101,12 +101,14 @@ impl Policy {
     }
 
     /// The weights as the bus carries them: an encoded `PolicyWeights` of
-    /// `run_id` at `version` (what the learner publishes, the actor applies).
-    pub fn to_weights_message(&self, run_id: &str, version: u64) -> Result<Vec<u8>> {
+    /// `run_id` at `version` of learner `epoch` (what the learner publishes,
+    /// the actor applies).
+    pub fn to_weights_message(&self, run_id: &str, version: u64, epoch: u64) -> Result<Vec<u8>> {
         use prost::Message;
         Ok(segdoom_proto::v1::PolicyWeights {
             run_id: run_id.to_string(),
             version,
+            epoch,
             safetensors: self.to_safetensors()?.into(),
             spec: Some(self.spec().to_wire()),
         }

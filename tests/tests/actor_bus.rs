@@ -58,7 +58,7 @@ fn collect<M: Message + Default + Send + 'static>(
 }
 
 fn weights(run: &str, version: u64, policy: &Policy) -> Vec<u8> {
-    policy.to_weights_message(run, version).unwrap()
+    policy.to_weights_message(run, version, 1).unwrap()
 }
 
 /// The fixed-mode thesis reward of a step, from the game variables before

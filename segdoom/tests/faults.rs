@@ -1,3 +1,5 @@
+//! Faults, with real processes and zenoh on loopback.
+//!
 //! A hostile bus: while `segdoom train` runs a 2-actor CartPole run, a
 //! foreign zenoh session connected to its router puts malformed, oversized,
 //! wrong-run, wrong-network, NaN-laden, out-of-range, replayed and
@@ -8,7 +10,8 @@
 //! under its reason. (The rogue starts once the actors act with the
 //! learner's weights: without TLS, an actor that joins while an impostor
 //! answers `weights/latest` cannot tell the two apart; see the README's
-//! trust model.)
+//! trust model.) Last, an actor is killed with SIGKILL: `train` starts it
+//! again and the run trains on.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
@@ -129,7 +132,7 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
     };
 
     let spec = NetworkSpec::mlp(4, 2);
-    let rogue = Policy::new(spec.clone(), tch::Device::Cpu, 666).unwrap().to_weights_message(RUN, u64::MAX).unwrap();
+    let rogue = Policy::new(spec.clone(), tch::Device::Cpu, 666).unwrap().to_weights_message(RUN, u64::MAX, 1).unwrap();
     let poisoned = {
         let p = Policy::new(spec, tch::Device::Cpu, 667).unwrap();
         tch::no_grad(|| {
@@ -137,7 +140,7 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
                 let _ = v.fill_(f64::NAN);
             }
         });
-        p.to_weights_message(RUN, version_at_start as u64 + 1).unwrap()
+        p.to_weights_message(RUN, version_at_start as u64 + 1, 1).unwrap()
     };
     let answer = rogue.clone();
     let _impostor = session
@@ -204,6 +207,24 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
     drop(_impostor);
     runtime.block_on(async { session.close().await }).unwrap();
 
+    // kill -9 an actor: train starts it again and training goes on.
+    let killed = std::process::Command::new("pkill")
+        .args(["-9", "-f", &format!("{}.*--id actor-1", run_dir.display())])
+        .status();
+    let killed_at = Instant::now();
+    assert!(killed.unwrap().success(), "no actor-1 process to kill");
+    let before = learner_stat(&status(&endpoint), "policy_version");
+    loop {
+        let s = status(&endpoint);
+        let back = s.iter().any(|((k, id), v)| k == "actor" && id == "actor-1" && v.contains_key("steps"));
+        if back && learner_stat(&s, "policy_version") > before + 2.0 {
+            eprintln!("actor-1 back and training on {:.1} s after kill -9", killed_at.elapsed().as_secs_f64());
+            break;
+        }
+        assert!(killed_at.elapsed() < Duration::from_secs(60), "no recovery from kill -9: {s:?}\n{}", train_log());
+        std::thread::sleep(Duration::from_millis(500));
+    }
+
     // Ctrl-C: the run stops with a checkpoint of finite weights.
     let _ = std::process::Command::new("kill").args(["-INT", &train.0.id().to_string()]).status();
     let code = train.0.wait().unwrap();
@@ -211,4 +232,87 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
     let (policy, _, state) = segdoom_learner::checkpoint::load(&run_dir, tch::Device::Cpu).unwrap();
     assert!(policy.is_finite(), "the checkpoint holds non-finite weights");
     assert!(state.version as f64 >= version);
+}
+
+/// A learner killed with SIGKILL under two live sync actors, restarted with
+/// `--resume` over a router: the actors take its new epoch's weights and the
+/// run trains on, with nothing else done.
+#[test]
+fn a_learner_restarted_under_live_actors_takes_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = free_endpoint();
+    let run = "restart";
+    let preset = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/cartpole.toml")).unwrap();
+    let config = dir.path().join("run.toml");
+    std::fs::write(&config, preset.replace("checkpoint_every = 100", "checkpoint_every = 5")).unwrap();
+    let run_dir = dir.path().join("run");
+    let bus = ["--mode", "client", "--connect", &endpoint, "--no-multicast-scouting"];
+    let role = |args: &[&str], log: &str| {
+        let log = std::fs::File::create(dir.path().join(log)).unwrap();
+        Reap(
+            bin()
+                .args(args)
+                .args(["--config", config.to_str().unwrap(), "--run", run])
+                .args(bus)
+                .stdout(std::process::Stdio::null())
+                .stderr(log)
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let logs = || {
+        ["learner.log", "learner2.log", "actor-0.log"]
+            .map(|f| format!("--- {f}\n{}", std::fs::read_to_string(dir.path().join(f)).unwrap_or_default()))
+            .join("\n")
+    };
+    let _router = Reap(
+        bin()
+            .args(["router", "--listen", &endpoint])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let rd = run_dir.to_str().unwrap();
+    let mut learner = role(&["learner", "--run-dir", rd], "learner.log");
+    let _a0 = role(&["actor", "--id", "actor-0"], "actor-0.log");
+    let _a1 = role(&["actor", "--id", "actor-1"], "actor-1.log");
+    let stats = |key: &str| {
+        let out = bin()
+            .args(["status", "--run", run, "--mode", "peer", "--connect", &endpoint, "--no-multicast-scouting"])
+            .arg("--json")
+            .output()
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+        let roles = v["roles"].as_array().cloned().unwrap_or_default();
+        roles
+            .iter()
+            .map(|r| (r["kind"].as_str().unwrap_or("").to_string(), r["stats"][key].as_f64()))
+            .collect::<Vec<_>>()
+    };
+    let wait = |what: &str, ok: &dyn Fn() -> bool| {
+        let t = Instant::now();
+        while !ok() {
+            assert!(t.elapsed() < Duration::from_secs(90), "{what}\n{}", logs());
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        t.elapsed()
+    };
+    // Past two checkpoints, then SIGKILL: no shutdown, no last checkpoint.
+    wait("10 updates", &|| stats("updates").iter().any(|(k, u)| k == "learner" && u.is_some_and(|u| u >= 10.0)));
+    let _ = learner.0.kill();
+    let _ = learner.0.wait();
+    let (_, _, saved) = segdoom_learner::checkpoint::load(&run_dir, tch::Device::Cpu).unwrap();
+    assert_eq!(saved.epoch, 1);
+    let _learner = role(&["learner", "--run-dir", rd, "--resume"], "learner2.log");
+    let took = wait("the actors acting with epoch 2's weights", &|| {
+        let epochs = stats("epoch");
+        epochs.iter().filter(|(k, e)| k == "actor" && *e == Some(2.0)).count() == 2
+            && epochs.iter().any(|(k, e)| k == "learner" && *e == Some(2.0))
+    });
+    eprintln!("both actors on epoch 2 {:.1} s after the restart", took.as_secs_f64());
+    let after = saved.updates as f64 + 5.0;
+    wait("five updates after the restart", &|| {
+        stats("updates").iter().any(|(k, u)| k == "learner" && u.is_some_and(|u| u >= after))
+    });
 }
