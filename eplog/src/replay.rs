@@ -50,3 +50,38 @@ pub fn publish(session: &zenoh::Session, messages: &[&LogMessage], speed: f64, s
     std::thread::sleep(Duration::from_millis(500));
     Ok(sent)
 }
+
+/// `messages` moved to run `run`: each key's run part replaced, and the
+/// `run_id` inside the messages that carry one. A replay goes to a run of
+/// its own by default, so a recording never lands on a live run's keys
+/// (its weights would reach that run's actors, its rollouts its learner).
+/// Messages whose key is not a segdoom key (image topics) are kept as they
+/// are.
+pub fn rerun(messages: &[&LogMessage], run: &segdoom_common::keys::RunId) -> Result<Vec<LogMessage>> {
+    use prost::Message;
+    use segdoom_proto::v1;
+    fn with_run<M: Message + Default>(data: &[u8], set: impl FnOnce(&mut M)) -> Result<Vec<u8>> {
+        let mut m: M = segdoom_proto::decode(data).map_err(|e| Error::Bus(e.to_string()))?;
+        set(&mut m);
+        Ok(m.encode_to_vec())
+    }
+    let new = run.as_str().to_string();
+    messages
+        .iter()
+        .map(|m| {
+            let Some(parts) = segdoom_common::keys::parse(&m.topic) else { return Ok((*m).clone()) };
+            let topic = match parts.rest {
+                Some(rest) => format!("segdoom/{new}/{}/{rest}", parts.topic),
+                None => format!("segdoom/{new}/{}", parts.topic),
+            };
+            let data = match m.message_type.as_str() {
+                "segdoom.v1.RolloutChunk" => with_run::<v1::RolloutChunk>(&m.data, |c| c.run_id.clone_from(&new))?,
+                "segdoom.v1.EpisodeSummary" => with_run::<v1::EpisodeSummary>(&m.data, |e| e.run_id.clone_from(&new))?,
+                "segdoom.v1.PolicyWeights" => with_run::<v1::PolicyWeights>(&m.data, |w| w.run_id.clone_from(&new))?,
+                "segdoom.v1.CaptureFrame" => with_run::<v1::CaptureFrame>(&m.data, |f| f.run_id.clone_from(&new))?,
+                _ => m.data.clone(),
+            };
+            Ok(LogMessage { topic, data, ..(*m).clone() })
+        })
+        .collect()
+}

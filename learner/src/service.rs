@@ -71,8 +71,14 @@ pub struct LearnerConfig {
     pub device: String,
     /// Checkpoint every this many updates (and on shutdown).
     pub checkpoint_every: u32,
-    /// Actors to wait for before the first update.
+    /// Actors an update needs: live ones before the first update, and in
+    /// sync mode past `rollout_timeout_s`, ones that delivered their rollout.
     pub min_actors: u32,
+    /// Sync: seconds from publishing weights to updating without the actors
+    /// that have not delivered their rollout by then (their partial rollouts
+    /// are dropped, counted as `dropped_late`) [default: 4x the previous
+    /// rollout's time, at least 60 s; 600 s for the first].
+    pub rollout_timeout_s: Option<f64>,
     /// `sync` (default) or `async`.
     pub mode: Mode,
     /// libtorch's intra-op threads for updates [default: one per core]. On a
@@ -133,6 +139,9 @@ impl segdoom_common::config::Validate for LearnerConfig {
                 return Err(ConfigValue { field, message: "must be at least 1".into() });
             }
         }
+        if self.rollout_timeout_s.is_some_and(|t| !(t.is_finite() && t > 0.0)) {
+            return Err(ConfigValue { field: "learner.rollout_timeout_s", message: "must be positive".into() });
+        }
         if self.torch_threads == Some(0) {
             return Err(ConfigValue {
                 field: "learner.torch_threads",
@@ -154,6 +163,7 @@ impl Default for LearnerConfig {
             device: "cpu".into(),
             checkpoint_every: 10,
             min_actors: 1,
+            rollout_timeout_s: None,
             mode: Mode::Sync,
             torch_threads: None,
             max_policy_lag: 1,
@@ -289,6 +299,9 @@ pub fn run(
     let started = Instant::now();
     let steps_at_start = progress.steps;
     let mut last_wait_log = Instant::now();
+    // Sync: since the weights the actors collect with went out.
+    let mut waiting_since = Instant::now();
+    let mut last_rollout: Option<Duration> = None;
     let mut last_stats: Option<Instant> = None;
     let mut samples_per_second = 0.0;
     while !shutdown.is_triggered() && progress.steps < config.ppo.total_steps {
@@ -318,16 +331,17 @@ pub fn run(
         }
         let live = alive.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
         // Data of actors that left is dropped: their rollout will not finish.
-        let gone: Vec<String> = learner.done.iter().filter(|a| !live.contains(*a)).cloned().collect();
-        for a in gone {
-            let n = learner.drop_actor(&a);
-            learner.counts.dropped_left += n;
-            progress.dropped_samples += n;
-        }
+        progress.dropped_samples += learner.drop_gone(&live);
         let enough = live.len() >= config.min_actors.max(1) as usize;
         let ready = enough
             && match config.mode {
-                Mode::Sync => live.iter().all(|a| learner.done.contains(a)),
+                Mode::Sync => {
+                    let timeout = rollout_timeout(config, last_rollout);
+                    let late = waiting_since.elapsed() >= timeout;
+                    let (ready, dropped) = learner.sync_ready(&live, late);
+                    progress.dropped_samples += dropped;
+                    ready
+                }
                 Mode::Async => learner.async_ready(&live),
             };
         if !ready {
@@ -343,6 +357,8 @@ pub fn run(
         let means = learner.window.means();
         progress.ep_rew_mean = means.reward;
         publish(&learner.policy, progress.version)?;
+        last_rollout = Some(waiting_since.elapsed());
+        waiting_since = Instant::now();
         let fps = (progress.steps - steps_at_start) as f64 / started.elapsed().as_secs_f64().max(1e-9);
         samples_per_second = fps;
         metrics.record(&progress, &means, fps)?;
@@ -357,6 +373,16 @@ pub fn run(
     presence.publish_stats(stats_message(&id, &progress, &learner.counts, samples_per_second, 0)).map_err(bus_err)?;
     tracing::info!(version = progress.version, steps = progress.steps, dir = %checkpoint::dir(run_dir).display(), "learner stopped; checkpoint written");
     Ok(progress)
+}
+
+/// How long a sync update waits for every live actor's rollout.
+fn rollout_timeout(config: &LearnerConfig, last_rollout: Option<Duration>) -> Duration {
+    if let Some(t) = config.rollout_timeout_s {
+        return Duration::from_secs_f64(t);
+    }
+    // A rollout takes about as long as the one before; the first also
+    // starts the engines (ViZDoom: seconds each).
+    last_rollout.map_or(Duration::from_secs(600), |d| (d * 4).max(Duration::from_secs(60)))
 }
 
 /// How often the learner's stats go out while it waits between updates.
@@ -389,6 +415,7 @@ fn stats_message(id: &ComponentId, p: &Progress, c: &Counts, samples_per_second:
         ("dropped_small", c.dropped_small as f64),
         ("dropped_replayed", c.dropped_replayed as f64),
         ("dropped_epoch", c.dropped_epoch as f64),
+        ("dropped_late", c.dropped_late as f64),
         ("skipped_steps", c.skipped_steps as f64),
         ("rolled_back", c.rolled_back as f64),
     ]);
@@ -435,6 +462,8 @@ struct Counts {
     dropped_replayed: u64,
     /// Samples acted with another learner epoch's weights.
     dropped_epoch: u64,
+    /// Samples of partial rollouts of actors late at the sync deadline.
+    dropped_late: u64,
     /// Gradient steps skipped for a non-finite loss or gradient.
     skipped_steps: u64,
     /// Updates taken back for leaving non-finite weights.
@@ -622,6 +651,7 @@ impl<'a> Learner<'a> {
         }
         self.next_sequence.insert(actor.clone(), chunk.sequence.saturating_add(1));
         let mut stale = 0;
+        let total: u64 = chunk.envs.iter().map(|e| e.steps.len() as u64).sum();
         for env in chunk.envs {
             let buf = self.streams.entry((actor.clone(), env.env_index)).or_default();
             for s in env.steps {
@@ -643,10 +673,13 @@ impl<'a> Learner<'a> {
         }
         self.counts.dropped_stale += stale;
         dropped += stale;
+        let kept = total - stale;
         if stale > 0 {
             tracing::debug!(actor, stale, version, "dropped samples of another policy version");
         }
-        if chunk.rollout_end {
+        // The end of a rollout of this version (or an empty one); a late
+        // actor's end of an older rollout does not count for this one.
+        if chunk.rollout_end && (kept > 0 || total == 0) {
             self.done.insert(actor);
         }
         dropped
@@ -664,6 +697,50 @@ impl<'a> Learner<'a> {
         }
         self.done.remove(actor);
         n
+    }
+
+    /// Drops what actors that are no longer live left (partial rollouts,
+    /// sequence numbers): their rollout will not finish, and a restarted
+    /// one starts afresh. Returns the samples dropped.
+    fn drop_gone(&mut self, live: &BTreeSet<String>) -> u64 {
+        let mut gone: BTreeSet<String> = self.done.iter().filter(|a| !live.contains(*a)).cloned().collect();
+        gone.extend(
+            self.streams
+                .iter()
+                .filter(|((a, _), b)| !b.steps.is_empty() && !live.contains(a))
+                .map(|((a, _), _)| a.clone()),
+        );
+        let mut n = 0;
+        for a in gone {
+            let d = self.drop_actor(&a);
+            self.next_sequence.remove(&a);
+            self.counts.dropped_left += d;
+            n += d;
+        }
+        n
+    }
+
+    /// Sync: ready once every live actor delivered its rollout, or when
+    /// `late` (past the deadline) with at least `min_actors` delivered: the
+    /// others' partial rollouts are dropped then, never trained on. Returns
+    /// readiness and the samples dropped.
+    fn sync_ready(&mut self, live: &BTreeSet<String>, late: bool) -> (bool, u64) {
+        let delivered = live.iter().filter(|a| self.done.contains(*a)).count();
+        if delivered == live.len() {
+            return (true, 0);
+        }
+        if !late || delivered < self.config.min_actors.max(1) as usize {
+            return (false, 0);
+        }
+        let mut n = 0;
+        let late: Vec<String> = live.iter().filter(|a| !self.done.contains(*a)).cloned().collect();
+        for a in &late {
+            let d = self.drop_actor(a);
+            tracing::warn!(actor = a, samples = d, "no rollout by the deadline: updating without it");
+            self.counts.dropped_late += d;
+            n += d;
+        }
+        (true, n)
     }
 
     /// Async: every live actor's environments together hold `n_steps` each.
@@ -801,6 +878,43 @@ mod tests {
         assert!(!l.async_ready(&live), "2 of n_steps samples");
         let (_, samples, lag) = l.rollout(5).unwrap();
         assert_eq!((samples, lag), (2, 0.5));
+    }
+
+    /// Sync with three actors: one delivers, one is late, one dies mid-way.
+    /// Nothing of an incomplete rollout trains, and nobody waits forever.
+    #[test]
+    fn sync_updates_go_on_without_late_and_dead_actors() {
+        let config: &'static LearnerConfig =
+            Box::leak(Box::new(LearnerConfig { min_actors: 1, ..LearnerConfig::default() }));
+        let mut l = learner(config, Path::new("/nonexistent"), &State::default());
+        let all: BTreeSet<String> = ["a", "b", "c"].map(String::from).into();
+        let on = |actor: &str| format!("segdoom/r/rollout/{actor}");
+        assert_eq!(l.accept(&on("a"), &chunk("a", 0, &[3, 3], true), 3, &all), 0);
+        assert_eq!(l.accept(&on("b"), &chunk("b", 0, &[3], false), 3, &all), 0);
+        assert_eq!(l.accept(&on("c"), &chunk("c", 0, &[3, 3, 3], false), 3, &all), 0);
+        assert_eq!(l.sync_ready(&all, false), (false, 0), "b and c are still collecting");
+        // c dies: its partial rollout goes, a and b remain.
+        let live: BTreeSet<String> = ["a", "b"].map(String::from).into();
+        assert_eq!(l.drop_gone(&live), 3);
+        assert_eq!(l.counts.dropped_left, 3);
+        assert_eq!(l.sync_ready(&live, false), (false, 0));
+        // The deadline: b's partial rollout goes, a's trains.
+        assert_eq!(l.sync_ready(&live, true), (true, 1));
+        assert_eq!(l.counts.dropped_late, 1);
+        let (rollout, samples, _) = l.rollout(3).unwrap();
+        assert_eq!((rollout.len(), samples), (2, 2), "only a's complete rollout");
+        // b's end of the old rollout comes late: stale, and not done for v4.
+        assert_eq!(l.accept(&on("b"), &chunk("b", 1, &[3], true), 4, &live), 1);
+        assert!(!l.done.contains("b"));
+        // With min_actors 2, one delivered rollout is not enough even late.
+        let two: &'static LearnerConfig =
+            Box::leak(Box::new(LearnerConfig { min_actors: 2, ..LearnerConfig::default() }));
+        let mut l = learner(two, Path::new("/nonexistent"), &State::default());
+        assert_eq!(l.accept(&on("a"), &chunk("a", 0, &[3], true), 3, &live), 0);
+        assert_eq!(l.sync_ready(&live, true), (false, 0));
+        assert_eq!(rollout_timeout(two, None), Duration::from_secs(600));
+        assert_eq!(rollout_timeout(two, Some(Duration::from_secs(30))), Duration::from_secs(120));
+        assert_eq!(rollout_timeout(two, Some(Duration::from_secs(1))), Duration::from_secs(60));
     }
 
     /// The recorded stream of rollout `k` (acted on by version `k + 1`).

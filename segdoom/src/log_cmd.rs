@@ -149,7 +149,8 @@ pub struct ReplayArgs {
 
 #[derive(Debug, clap::Subcommand)]
 enum ReplayJob {
-    /// Put the recorded messages back on the bus under their keys.
+    /// Put the recorded messages back on the bus, under a run of their own
+    /// (`<recorded run>-replay`) unless told otherwise.
     Publish {
         /// The recording (several files of a rotated one, in order).
         #[arg(required = true)]
@@ -157,6 +158,14 @@ enum ReplayJob {
         /// Pace: 1 is as recorded, 2 twice as fast, 0 as fast as possible.
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
+        /// The run to publish under: keys and the messages' run ids are
+        /// rewritten [default: the recorded run's id with `-replay`].
+        #[arg(long, conflicts_with = "same_run")]
+        run: Option<String>,
+        /// Publish on the recorded keys, unchanged: the recorded weights and
+        /// rollouts reach whatever runs there now.
+        #[arg(long)]
+        same_run: bool,
         #[command(flatten)]
         bus: BusArgs,
     },
@@ -240,7 +249,7 @@ enum ReplayJob {
 /// Runs `segdoom replay`.
 pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     match args.job {
-        ReplayJob::Publish { files, speed, bus } => publish(&files, speed, &bus),
+        ReplayJob::Publish { files, speed, run, same_run, bus } => publish(&files, speed, run, same_run, &bus),
         ReplayJob::Stats { files, json } => print_stats(&files, json),
         ReplayJob::Heatmap { files, wad, map, actor, radius, width, out } => {
             heatmap(&files, wad, &map, actor.as_deref(), radius, width, &out)
@@ -260,7 +269,7 @@ fn bus_messages(logs: &[LogFile]) -> Vec<&LogMessage> {
     logs.iter().flat_map(|l| &l.messages).filter(|m| m.message_type.starts_with("segdoom.")).collect()
 }
 
-fn publish(files: &[PathBuf], speed: f64, bus: &BusArgs) -> anyhow::Result<()> {
+fn publish(files: &[PathBuf], speed: f64, run: Option<String>, same_run: bool, bus: &BusArgs) -> anyhow::Result<()> {
     if !(speed.is_finite() && speed >= 0.0) {
         bail!("--speed must be 0 (as fast as possible) or positive");
     }
@@ -269,6 +278,19 @@ fn publish(files: &[PathBuf], speed: f64, bus: &BusArgs) -> anyhow::Result<()> {
     if messages.is_empty() {
         bail!("{}: no segdoom messages to publish", files[0].display());
     }
+    let moved;
+    let messages: Vec<&LogMessage> = if same_run {
+        messages
+    } else {
+        let recorded = messages
+            .iter()
+            .find_map(|m| segdoom_common::keys::parse(&m.topic).map(|k| k.run.to_string()))
+            .unwrap_or_else(|| "recording".into());
+        let run = segdoom_common::keys::RunId::new(run.unwrap_or(format!("{recorded}-replay")))?;
+        tracing::info!(from = recorded, to = %run, "publishing under a run of its own (--same-run keeps the recorded keys)");
+        moved = segdoom_eplog::replay::rerun(&messages, &run)?;
+        moved.iter().collect()
+    };
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let _guard = runtime.enter();
     let session = runtime.block_on(bus.open())?;

@@ -168,7 +168,7 @@ fn a_recorded_deathmatch_reads_back_everywhere() {
     assert_eq!(data.of_type("segdoom.v1.CaptureFrame").count() as u64, (2 * STEPS).div_ceil(3));
     assert_eq!(data.messages.len(), data.of_type("segdoom.v1.CaptureFrame").count());
 
-    // publish: the same messages come back on the bus, under their keys.
+    // publish --same-run: the same messages come back on the bus, under their keys.
     let ep = free_endpoint();
     let config = segdoom_common::bus::BusArgs::loopback(vec![ep.clone()], vec![]).zenoh_config().unwrap();
     let session = zenoh::open(config).wait().unwrap();
@@ -180,7 +180,7 @@ fn a_recorded_deathmatch_reads_back_everywhere() {
         .wait()
         .unwrap();
     let out = bin()
-        .args(["replay", "publish", file_s, "--speed", "0", "--connect", &ep, "--no-multicast-scouting"])
+        .args(["replay", "publish", file_s, "--speed", "0", "--same-run", "--connect", &ep, "--no-multicast-scouting"])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", text(&out));
@@ -191,9 +191,35 @@ fn a_recorded_deathmatch_reads_back_everywhere() {
         .filter(|m| m.message_type.starts_with("segdoom."))
         .map(|m| (m.topic.clone(), m.data.clone()))
         .collect();
-    let got = got.lock().unwrap().clone();
-    assert_eq!(got.len(), expected.len());
-    assert!(got == expected, "replayed messages differ from the recording");
+    let same = got.lock().unwrap().clone();
+    assert_eq!(same.len(), expected.len());
+    assert!(same == expected, "replayed messages differ from the recording");
+    // By default a replay goes to a run of its own: nothing on the live keys,
+    // and the messages say the new run.
+    got.lock().unwrap().clear();
+    let moved: Received = Arc::default();
+    let m = moved.clone();
+    let _moved_sub = session
+        .declare_subscriber("segdoom/eplog-replay/**")
+        .callback(move |s| m.lock().unwrap().push((s.key_expr().to_string(), s.payload().to_bytes().into_owned())))
+        .wait()
+        .unwrap();
+    let out = bin()
+        .args(["replay", "publish", file_s, "--speed", "0", "--connect", &ep, "--no-multicast-scouting"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(got.lock().unwrap().is_empty(), "a default replay reached the recorded run's keys");
+    let moved = moved.lock().unwrap().clone();
+    assert_eq!(moved.len(), expected.len());
+    let episodes: Vec<EpisodeSummary> = moved
+        .iter()
+        .filter(|(k, _)| k.starts_with("segdoom/eplog-replay/episode/"))
+        .map(|(_, b)| segdoom_proto::decode(b).unwrap())
+        .collect();
+    assert!(!episodes.is_empty() && episodes.iter().all(|e| e.run_id == "eplog-replay"));
+    drop(_moved_sub);
     drop(_sub);
     let _ = session.close().wait();
 
