@@ -13,6 +13,7 @@
 //! - [`maps`]: config paths: `maps:NAME`, relative to the config file, the
 //!   maps directory (`--maps-dir`, `SEGDOOM_MAPS`, the checkout's).
 //! - [`presence`]: liveliness tokens (one process per id) and served stats.
+//! - [`queue`]: byte-bounded queues from zenoh callbacks to workers.
 //! - [`shutdown`]: one signal that reaches every task and thread.
 //! - [`telemetry`]: the one tracing initialiser.
 
@@ -27,6 +28,7 @@ pub mod config;
 pub mod keys;
 pub mod maps;
 pub mod presence;
+pub mod queue;
 pub mod shutdown;
 pub mod telemetry;
 

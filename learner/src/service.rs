@@ -23,7 +23,6 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{Receiver, channel};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -31,6 +30,7 @@ use prost::Message;
 use segdoom_codec::check::{Limits, Reason, Rejection, check_chunk};
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::presence::{Latest, Presence};
+use segdoom_common::queue::byte_queue;
 use segdoom_common::shutdown::Shutdown;
 use segdoom_policy::{NetworkSpec, Policy, Precision, SplitMix64};
 use segdoom_proto::v1::{ComponentStats, EpisodeSummary, Step};
@@ -101,6 +101,10 @@ pub struct LearnerConfig {
     /// Largest message the learner takes from the bus, in MiB (refused and
     /// counted above; zenoh drops those above twice this as they arrive).
     pub max_message_mib: u32,
+    /// Rollout chunks waiting for the learner, at most, in MiB: beyond it a
+    /// chunk is refused (`rejected_queue_full`) and its actor's rollout
+    /// restarts at the sequence gap.
+    pub queue_mib: u32,
 }
 
 impl segdoom_common::config::Validate for LearnerConfig {
@@ -134,6 +138,7 @@ impl segdoom_common::config::Validate for LearnerConfig {
             ("learner.max_envs", self.max_envs),
             ("learner.max_chunk_steps", self.max_chunk_steps),
             ("learner.max_message_mib", self.max_message_mib),
+            ("learner.queue_mib", self.queue_mib),
         ] {
             if v == 0 {
                 return Err(ConfigValue { field, message: "must be at least 1".into() });
@@ -172,6 +177,7 @@ impl Default for LearnerConfig {
             max_envs: 64,
             max_chunk_steps: 16_384,
             max_message_mib: 256,
+            queue_mib: 1024,
         }
     }
 }
@@ -249,19 +255,25 @@ pub fn run(
     let weights =
         Latest::declare(session, keys::weights(run).map_err(bus_err)?, keys::weights_latest(run).map_err(bus_err)?)
             .map_err(bus_err)?;
-    let (chunk_tx, chunks): (_, Receiver<(String, Vec<u8>)>) = channel();
+    // Bounded in bytes: a flood costs at most the bound (refused beyond it,
+    // counted as rejected_queue_full), and zenoh's threads never block.
+    let (chunk_tx, chunks) = byte_queue::<(String, Vec<u8>)>((config.queue_mib as usize) << 20);
     let _rollouts = session
         .declare_subscriber(keys::rollout_all(run).map_err(bus_err)?)
         .callback(move |s| {
-            let _ = chunk_tx.send((s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned()));
+            let bytes = s.payload().to_bytes().into_owned();
+            let n = bytes.len();
+            chunk_tx.send((s.key_expr().as_str().to_string(), bytes), n);
         })
         .wait()
         .map_err(bus_err)?;
-    let (ep_tx, episodes): (_, Receiver<Vec<u8>>) = channel();
+    let (ep_tx, episodes) = byte_queue::<Vec<u8>>(EPISODE_QUEUE_BYTES);
     let _episodes = session
         .declare_subscriber(keys::episode_all(run).map_err(bus_err)?)
         .callback(move |s| {
-            let _ = ep_tx.send(s.payload().to_bytes().into_owned());
+            let bytes = s.payload().to_bytes().into_owned();
+            let n = bytes.len();
+            ep_tx.send(bytes, n);
         })
         .wait()
         .map_err(bus_err)?;
@@ -312,7 +324,8 @@ pub fn run(
                 .publish_stats(stats_message(&id, &progress, &learner.counts, samples_per_second, live))
                 .map_err(bus_err)?;
         }
-        for bytes in episodes.try_iter() {
+        learner.counts.queue_full = chunks.refused() + episodes.refused();
+        while let Ok(bytes) = episodes.recv_timeout(Duration::ZERO) {
             match check_episode(&bytes, run) {
                 Ok(e) => {
                     learner.window.push(&e);
@@ -385,6 +398,9 @@ fn rollout_timeout(config: &LearnerConfig, last_rollout: Option<Duration>) -> Du
     last_rollout.map_or(Duration::from_secs(600), |d| (d * 4).max(Duration::from_secs(60)))
 }
 
+/// Episode summaries waiting, at most (a summary is ~100 bytes).
+const EPISODE_QUEUE_BYTES: usize = 16 << 20;
+
 /// How often the learner's stats go out while it waits between updates.
 const STATS_INTERVAL: Duration = Duration::from_secs(2);
 
@@ -416,6 +432,7 @@ fn stats_message(id: &ComponentId, p: &Progress, c: &Counts, samples_per_second:
         ("dropped_replayed", c.dropped_replayed as f64),
         ("dropped_epoch", c.dropped_epoch as f64),
         ("dropped_late", c.dropped_late as f64),
+        ("rejected_queue_full", c.queue_full as f64),
         ("skipped_steps", c.skipped_steps as f64),
         ("rolled_back", c.rolled_back as f64),
     ]);
@@ -472,6 +489,8 @@ struct Counts {
     logged: HashMap<Reason, Instant>,
     /// The learner's epoch, for its stats.
     epoch: u64,
+    /// Messages refused for want of queue room.
+    queue_full: u64,
 }
 
 impl Counts {
