@@ -221,7 +221,9 @@ fn paths_mut(c: &mut RunConfig) -> Vec<&mut PathBuf> {
     if let EnvConfig::Doom(d) = &mut c.actor.env {
         out.extend([&mut d.game.wad, &mut d.game.bots_cfg].into_iter().flatten());
     }
-    out.extend([&mut c.segmenter.model, &mut c.recorder.out, &mut c.bus.zenoh_config].into_iter().flatten());
+    out.extend(
+        [&mut c.segmenter.model, &mut c.recorder.out, &mut c.bus.zenoh_config, &mut c.bus.tls].into_iter().flatten(),
+    );
     out
 }
 

@@ -297,7 +297,14 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     let _guard = runtime.enter();
     // The launcher is the run's router: every role connects to it as a
     // client, as roles do to a cluster's router.
-    let listen = if job.bus.listen.is_empty() { vec![free_loopback_endpoint()?] } else { job.bus.listen.clone() };
+    // With --tls it is a TLS router, and the roles show their certificates.
+    // Absolute: the roles may not share this working directory.
+    let tls = job.bus.tls.as_deref().map(|d| std::path::absolute(d).unwrap_or_else(|_| d.to_path_buf()));
+    let loopback = || -> Result<String> {
+        let ep = free_loopback_endpoint()?;
+        Ok(if tls.is_some() { ep.replacen("tcp/", "tls/", 1) } else { ep })
+    };
+    let listen = if job.bus.listen.is_empty() { vec![loopback()?] } else { job.bus.listen.clone() };
     let router = BusArgs {
         mode: Some(job.bus.mode.unwrap_or(Mode::Router)),
         listen: listen.clone(),
@@ -308,10 +315,9 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     let child_bus = BusArgs {
         mode: Some(Mode::Client),
         connect: vec![child_endpoint(&listen[0])],
-        listen: Vec::new(),
-        zenoh_config: None,
         no_multicast_scouting: true,
-        max_message_bytes: None,
+        tls,
+        ..BusArgs::default()
     };
     let (trigger, shutdown) = Shutdown::new();
     runtime.block_on(async { trigger_on_signals(trigger) });

@@ -13,12 +13,14 @@
 //! - [`eval`]: playing episodes with a checkpoint or a random policy.
 //! - [`status`]: the live roles of a run and their stats; waiting for roles.
 //! - [`router`]: the zenoh router role.
+//! - [`certs`]: `segdoom certs`, a CA and one certificate per role for `--tls`.
 //! - [`plot`]: frags per episode against the random policy (matplotlib).
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod args;
+pub mod certs;
 pub mod config;
 pub mod eval;
 pub mod launch;

@@ -27,29 +27,52 @@ impl Mode {
 }
 
 /// Bus flags, flattened into every service's arguments.
+///
+/// Secure by default: without flags a role is a peer that listens on
+/// loopback only, scouts nothing by multicast and connects to the router at
+/// [`DEFAULT_ROUTER`] on this host (`segdoom router`, or `segdoom train`'s
+/// own). A cluster exposes its router alone (`segdoom router --listen
+/// tcp/0.0.0.0:7447`), and the other roles `--connect` to it.
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct BusArgs {
-    /// zenoh mode [default: peer, or what --zenoh-config says].
+    /// zenoh mode [default: peer; client with --tls; or what --zenoh-config says].
     #[arg(long, value_enum)]
     pub mode: Option<Mode>,
-    /// Endpoints to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
+    /// Endpoints to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)
+    /// [default: the router on this host, tcp/127.0.0.1:7447 (tls/ with --tls)].
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
-    /// Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    /// Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (repeatable) [default:
+    /// loopback only: a free port for a peer, none for a client].
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
     /// A zenoh JSON5 configuration file; the flags above override it.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
-    /// Do not look for peers by multicast (use explicit --connect endpoints).
+    /// Look for peers by UDP multicast on the local network (off by default).
+    #[arg(long, conflicts_with = "no_multicast_scouting")]
+    pub multicast_scouting: bool,
+    /// Do not look for peers by multicast (the default; kept for old scripts).
     #[arg(long)]
     pub no_multicast_scouting: bool,
+    /// Mutual TLS with the files `segdoom certs` wrote into DIR (`ca.pem` and
+    /// this role's `<role>.pem`/`<role>.key`): every role is then a client
+    /// of a router, which enforces access control (see the README).
+    #[arg(long, value_name = "DIR")]
+    pub tls: Option<PathBuf>,
     /// The largest message this session takes (zenoh drops larger ones as
     /// they arrive; its default is 1 GiB). Set by a role from its config,
     /// not a flag.
     #[arg(skip)]
     pub max_message_bytes: Option<usize>,
+    /// Whose certificate this session shows with --tls ([`crate::tls::Role`]);
+    /// set by the role, not a flag. Tools that only watch show `observer`.
+    #[arg(skip)]
+    pub role: Option<crate::tls::Role>,
 }
+
+/// The router's address on its own host, which roles connect to by default.
+pub const DEFAULT_ROUTER: &str = "127.0.0.1:7447";
 
 /// The `[bus]` section of a run config: how every role of the run reaches
 /// the bus unless its flags say otherwise.
@@ -64,9 +87,12 @@ pub struct BusConfig {
     pub listen: Vec<String>,
     /// A zenoh JSON5 configuration file (relative to the run config).
     pub zenoh_config: Option<PathBuf>,
-    /// Look for peers by multicast (default: on, zenoh's default). Any bus
-    /// flag on the command line replaces this whole section.
+    /// Look for peers by multicast (default: off). Any bus flag on the
+    /// command line replaces this whole section.
     pub multicast_scouting: Option<bool>,
+    /// Mutual TLS with the certificates in this directory (relative to the
+    /// run config), as `--tls`.
+    pub tls: Option<PathBuf>,
 }
 
 /// A free TCP endpoint on loopback for a session of our own to listen on.
@@ -86,6 +112,8 @@ impl BusArgs {
             && self.listen.is_empty()
             && self.zenoh_config.is_none()
             && !self.no_multicast_scouting
+            && !self.multicast_scouting
+            && self.tls.is_none()
     }
 
     /// These flags, or a run config's `[bus]` when none is given: flags
@@ -101,8 +129,11 @@ impl BusArgs {
             connect: section.connect.clone(),
             listen: section.listen.clone(),
             zenoh_config: section.zenoh_config.clone(),
+            multicast_scouting: section.multicast_scouting == Some(true),
             no_multicast_scouting: section.multicast_scouting == Some(false),
+            tls: section.tls.clone(),
             max_message_bytes: self.max_message_bytes,
+            role: self.role,
         }
     }
 
@@ -122,10 +153,34 @@ impl BusArgs {
         if let Some(z) = &self.zenoh_config {
             out.extend(["--zenoh-config".to_string(), z.display().to_string()]);
         }
+        if self.multicast_scouting {
+            out.push("--multicast-scouting".to_string());
+        }
         if self.no_multicast_scouting {
             out.push("--no-multicast-scouting".to_string());
         }
+        if let Some(dir) = &self.tls {
+            out.extend(["--tls".to_string(), dir.display().to_string()]);
+        }
         out
+    }
+
+    /// These flags, shown by `role` with --tls.
+    pub fn as_role(&self, role: crate::tls::Role) -> Self {
+        Self { role: Some(role), ..self.clone() }
+    }
+
+    /// The mode a session of these flags runs in, where the flags decide it
+    /// (None: a --zenoh-config file's own).
+    pub fn effective_mode(&self) -> Option<Mode> {
+        match (self.mode, &self.tls, &self.zenoh_config) {
+            (Some(m), _, _) => Some(m),
+            // Access control runs in the router, so with TLS every other
+            // role goes through one.
+            (None, Some(_), _) => Some(Mode::Client),
+            (None, None, Some(_)) => None,
+            (None, None, None) => Some(Mode::Peer),
+        }
     }
 
     /// Args for a peer on loopback that only talks to the given endpoints:
@@ -136,13 +191,19 @@ impl BusArgs {
             connect,
             listen,
             zenoh_config: None,
+            multicast_scouting: false,
             no_multicast_scouting: true,
+            tls: None,
             max_message_bytes: None,
+            role: None,
         }
     }
 
-    /// The zenoh configuration these flags describe.
+    /// The zenoh configuration these flags describe. Where neither the flags
+    /// nor a --zenoh-config file say otherwise, it is the secure default of
+    /// [`BusArgs`]: loopback listeners, no multicast, the local router.
     pub fn zenoh_config(&self) -> Result<zenoh::Config> {
+        let file = self.zenoh_config.is_some();
         let mut config = match &self.zenoh_config {
             Some(path) => {
                 zenoh::Config::from_file(path).map_err(|e| Error::BusConfig(format!("{}: {e}", path.display())))?
@@ -152,21 +213,60 @@ impl BusArgs {
         let mut set = |key: &str, value: String| {
             config.insert_json5(key, &value).map_err(|e| Error::BusConfig(format!("{key} = {value}: {e}")))
         };
-        if let Some(mode) = self.mode {
+        let mode = self.effective_mode();
+        if let Some(mode) = mode {
             set("mode", format!("\"{}\"", mode.as_str()))?;
         }
+        let scheme = if self.tls.is_some() { "tls" } else { "tcp" };
+        // A peer or client told neither where to listen nor where to connect
+        // goes through the local router; one told only where to listen (as
+        // tests are) is one that others connect to.
+        let told = !self.connect.is_empty() || !self.listen.is_empty() || file;
+        let connect = match (told, mode) {
+            (true, _) => self.connect.clone(),
+            (false, Some(Mode::Peer | Mode::Client)) => vec![format!("{scheme}/{DEFAULT_ROUTER}")],
+            (false, _) => Vec::new(),
+        };
+        let listen = match (self.listen.is_empty(), file, mode) {
+            (false, _, _) => self.listen.clone(),
+            (true, false, Some(Mode::Peer)) => vec![format!("{scheme}/127.0.0.1:0")],
+            (true, false, Some(Mode::Router)) => vec![format!("{scheme}/{DEFAULT_ROUTER}")],
+            _ => Vec::new(),
+        };
+        if self.tls.is_some()
+            && let Some(bad) = connect.iter().chain(&listen).find(|e| !e.starts_with("tls/"))
+        {
+            return Err(Error::BusConfig(format!(
+                "with --tls every endpoint is tls/HOST:PORT, not {bad}: plain TCP would bypass the certificates"
+            )));
+        }
         let list = |v: &[String]| serde_json::to_string(v).unwrap_or_default();
-        if !self.connect.is_empty() {
-            set("connect/endpoints", list(&self.connect))?;
+        if !connect.is_empty() || !file {
+            set("connect/endpoints", list(&connect))?;
         }
-        if !self.listen.is_empty() {
-            set("listen/endpoints", list(&self.listen))?;
+        if !listen.is_empty() || !file {
+            set("listen/endpoints", list(&listen))?;
         }
-        if self.no_multicast_scouting {
+        if self.multicast_scouting {
+            set("scouting/multicast/enabled", "true".into())?;
+        } else if self.no_multicast_scouting || !file {
             set("scouting/multicast/enabled", "false".into())?;
         }
         if let Some(n) = self.max_message_bytes {
             set("transport/link/rx/max_message_size", n.to_string())?;
+        }
+        if let Some(dir) = &self.tls {
+            let role = if mode == Some(Mode::Router) {
+                crate::tls::Role::Router
+            } else {
+                self.role.unwrap_or(crate::tls::Role::Observer)
+            };
+            for (key, value) in crate::tls::zenoh_settings(dir, role)? {
+                set(key, value)?;
+            }
+            if mode == Some(Mode::Router) {
+                set("access_control", crate::tls::access_control().to_string())?;
+            }
         }
         Ok(config)
     }
@@ -232,6 +332,50 @@ mod tests {
         let merged = flags.over(&section);
         assert_eq!((merged.mode, merged.no_multicast_scouting), (None, false));
         assert_eq!(merged.to_flags(), ["--connect", "tcp/127.0.0.1:1"].map(String::from));
+    }
+
+    fn get(config: &zenoh::Config, key: &str) -> String {
+        config.get_json(key).unwrap().replace(' ', "")
+    }
+
+    #[test]
+    fn the_defaults_are_loopback_only_without_multicast() {
+        let peer = BusArgs::default().zenoh_config().unwrap();
+        assert_eq!(get(&peer, "mode"), "\"peer\"");
+        assert_eq!(get(&peer, "listen/endpoints"), "[\"tcp/127.0.0.1:0\"]");
+        assert_eq!(get(&peer, "connect/endpoints"), "[\"tcp/127.0.0.1:7447\"]");
+        assert_eq!(get(&peer, "scouting/multicast/enabled"), "false");
+        // A client listens nowhere; a router on loopback; asked, multicast.
+        let client = BusArgs { mode: Some(Mode::Client), ..BusArgs::default() }.zenoh_config().unwrap();
+        assert_eq!(get(&client, "listen/endpoints"), "[]");
+        let router = BusArgs { mode: Some(Mode::Router), ..BusArgs::default() }.zenoh_config().unwrap();
+        assert_eq!(get(&router, "listen/endpoints"), "[\"tcp/127.0.0.1:7447\"]");
+        assert_eq!(get(&router, "connect/endpoints"), "[]");
+        let scouting = BusArgs { multicast_scouting: true, ..BusArgs::default() }.zenoh_config().unwrap();
+        assert_eq!(get(&scouting, "scouting/multicast/enabled"), "true");
+        // Told where to listen only: others connect to it.
+        let listening = BusArgs::loopback(vec!["tcp/127.0.0.1:9".into()], vec![]).zenoh_config().unwrap();
+        assert_eq!(get(&listening, "connect/endpoints"), "[]");
+    }
+
+    #[test]
+    fn tls_makes_a_client_of_the_router_and_refuses_plain_tcp() {
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["ca.pem", "actor.pem", "actor.key", "router.pem", "router.key"] {
+            std::fs::write(dir.path().join(f), "x").unwrap();
+        }
+        let tls = BusArgs { tls: Some(dir.path().into()), role: Some(crate::tls::Role::Actor), ..BusArgs::default() };
+        let c = tls.zenoh_config().unwrap();
+        assert_eq!(get(&c, "mode"), "\"client\"");
+        assert_eq!(get(&c, "connect/endpoints"), "[\"tls/127.0.0.1:7447\"]");
+        assert!(get(&c, "transport/link/tls/connect_certificate").ends_with("actor.pem\""));
+        assert_eq!(get(&c, "transport/link/tls/enable_mtls"), "true");
+        let router = BusArgs { mode: Some(Mode::Router), ..tls.clone() }.zenoh_config().unwrap();
+        assert!(get(&router, "transport/link/tls/listen_certificate").ends_with("router.pem\""));
+        assert_eq!(get(&router, "access_control/enabled"), "true");
+        let plain = BusArgs { connect: vec!["tcp/10.0.0.5:7447".into()], ..tls };
+        let err = plain.zenoh_config().expect_err("tcp with --tls");
+        assert!(err.to_string().contains("tls/HOST:PORT"), "{err}");
     }
 
     #[test]

@@ -4,8 +4,9 @@
 //! # Layout
 //! - [`alloc`]: keeping libtorch's large temporaries on the heap.
 //! - [`batches`]: minibatches that batch norm can train on.
-//! - [`bus`]: [`bus::BusArgs`], the `--mode/--connect/--listen/--zenoh-config`
-//!   flags flattened into every service, and opening a zenoh session from them.
+//! - [`bus`]: [`bus::BusArgs`], the `--mode/--connect/--listen/--tls/...`
+//!   flags flattened into every service, and opening a zenoh session from
+//!   them (loopback only, no multicast, unless told otherwise).
 //! - [`keys`]: every key expression segdoom uses, built here and nowhere else,
 //!   from validated [`keys::RunId`] and [`keys::ComponentId`] newtypes.
 //! - [`classes`]: the 13 semantic classes, the status-bar rows, per-class IoU.
@@ -16,6 +17,7 @@
 //! - [`queue`]: byte-bounded queues from zenoh callbacks to workers.
 //! - [`shutdown`]: one signal that reaches every task and thread.
 //! - [`telemetry`]: the one tracing initialiser.
+//! - [`tls`]: mutual TLS files and the router's access control (`--tls`).
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
@@ -31,6 +33,7 @@ pub mod presence;
 pub mod queue;
 pub mod shutdown;
 pub mod telemetry;
+pub mod tls;
 
 /// Errors of the shared plumbing.
 #[derive(Debug, thiserror::Error)]

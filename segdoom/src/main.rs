@@ -45,9 +45,15 @@ enum Command {
     /// segdoom/<run>/weights; checkpoints and metrics in --run-dir. Ctrl-C
     /// leaves a resumable checkpoint.
     Learner(roles_cmd::LearnerArgs),
-    /// Run a zenoh router (every run's roles connect to it as clients);
-    /// `zenohd` works as well. Listens on tcp/127.0.0.1:7447 unless --listen.
+    /// Run a zenoh router (every run's roles connect to it); `zenohd` works
+    /// as well. Listens on tcp/127.0.0.1:7447 unless --listen; with --tls it
+    /// takes only certified roles and enforces who may put what.
     Router(roles_cmd::RouterArgs),
+    /// Make the certificates for --tls: a CA and one certificate per role
+    /// (router, learner, actor, segmenter, recorder, observer), valid for
+    /// --hosts and loopback. Copy ca.pem and a role's .pem/.key to its hosts;
+    /// keep ca.key elsewhere.
+    Certs(CertsArgs),
     /// Show the live roles of a run (learner, actors, segmenters, recorders)
     /// with their latest stats; --wait ROLE... waits until they are up.
     Status(roles_cmd::StatusArgs),
@@ -71,6 +77,21 @@ enum Command {
     /// Benchmarks with their baselines measured in the same run.
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+/// `segdoom certs` arguments.
+#[derive(Debug, clap::Args)]
+struct CertsArgs {
+    /// Where to write ca.pem, ca.key and <role>.pem/<role>.key.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Host names or addresses roles reach each other at (the router's
+    /// above all); comma-separated or repeated. Loopback is always included.
+    #[arg(long, value_name = "HOST")]
+    hosts: Vec<String>,
+    /// Replace certificates already in DIR (every role then needs the new ones).
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -118,6 +139,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Actor(args) => roles_cmd::actor(args),
         Command::Learner(args) => roles_cmd::learner(args),
         Command::Router(args) => roles_cmd::router(args),
+        Command::Certs(a) => {
+            let w = segdoom_cluster::certs::make(&a.out, &a.hosts, a.force)?;
+            tracing::info!(dir = %a.out.display(), files = w.files.len(), names = ?w.names, "wrote certificates");
+            Ok(())
+        }
         Command::Status(args) => roles_cmd::status(args),
         Command::Train(args) => train_cmd::train(args),
         Command::Eval(args) => train_cmd::eval(args),

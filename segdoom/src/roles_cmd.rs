@@ -9,6 +9,7 @@ use segdoom_cluster::args::RunArgs;
 use segdoom_cluster::config::{Maps, Source};
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::shutdown::Shutdown;
+use segdoom_common::tls::Role;
 
 /// How long a role keeps trying to reach its router before it gives up.
 pub const BUS_PATIENCE: Duration = Duration::from_secs(60);
@@ -66,7 +67,7 @@ pub fn actor(args: ActorArgs) -> anyhow::Result<()> {
         None => keys::default_actor_id()?,
     };
     let config = segdoom_cluster::role::actor(&loaded.config, &id);
-    let bus = args.run.bus(&loaded.config);
+    let bus = args.run.bus(&loaded.config).as_role(Role::Actor);
     let runtime = runtime()?;
     let report = runtime.block_on(async {
         let session = bus.open_patiently(BUS_PATIENCE).await?;
@@ -134,7 +135,7 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
     let run_dir = args.dir.run_dir.clone().unwrap_or_else(|| segdoom_learner::service::default_run_dir(&run));
     let toml = segdoom_cluster::launch::prepare_run_dir(&loaded, &run_dir, args.dir.resume)?;
     let role = segdoom_cluster::role::learner(&loaded.config, toml, run_dir.clone(), args.dir.resume)?;
-    let mut bus = args.run.bus(&loaded.config);
+    let mut bus = args.run.bus(&loaded.config).as_role(Role::Learner);
     // zenoh drops what is far beyond the learner's limit before it fills
     // memory; up to twice the limit arrives, to be refused and counted.
     bus.max_message_bytes = Some((loaded.config.learner.max_message_mib as usize) << 21);

@@ -110,8 +110,8 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     })?;
     // Its own loopback router unless the command line says where the bus
     // is (the run's [bus] is where it trained, maybe a router long gone).
-    let mut bus = args.run.bus.clone();
-    if bus.connect.is_empty() && bus.listen.is_empty() && bus.zenoh_config.is_none() {
+    let mut bus = args.run.bus.as_role(segdoom_common::tls::Role::Actor);
+    if bus.connect.is_empty() && bus.listen.is_empty() && bus.zenoh_config.is_none() && bus.tls.is_none() {
         bus = BusArgs {
             mode: Some(Mode::Router),
             listen: vec![free_loopback_endpoint()?],

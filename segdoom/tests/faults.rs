@@ -1,6 +1,6 @@
 //! Faults, with real processes and zenoh on loopback.
 //!
-//! A hostile bus: while `segdoom train` runs a 2-actor CartPole run, a
+//! A hostile bus: while `segdoom train` runs a 3-actor CartPole run, a
 //! foreign zenoh session connected to its router puts malformed, oversized,
 //! wrong-run, wrong-network, NaN-laden, out-of-range, replayed and
 //! unannounced messages on the run's rollout, episode, weights and stats
@@ -10,14 +10,21 @@
 //! under its reason. (The rogue starts once the actors act with the
 //! learner's weights: without TLS, an actor that joins while an impostor
 //! answers `weights/latest` cannot tell the two apart; see the README's
-//! trust model.) Last, an actor is killed with SIGKILL: `train` starts it
-//! again and the run trains on.
+//! trust model.) Then actors are killed with SIGKILL, one after another:
+//! `train` starts each again and the run trains on. A learner is killed
+//! with SIGKILL and resumed under live actors, and killed inside its
+//! checkpoint save at its failpoints.
+//!
+//! CI runs lean counts; `scripts/faults` sets `SEGDOOM_FAULTS_FULL=1` for
+//! the full ones (10 actor kills, 5 learner restarts, every
+//! failpoint).
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
 mod common;
 
 use std::collections::BTreeMap;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use common::{bin, free_endpoint, text, wait_for_role};
@@ -87,7 +94,7 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
     let run_dir = dir.path().join("run");
     let log = std::fs::File::create(dir.path().join("train.log")).unwrap();
     let train = bin()
-        .args(["train", "--config", config.to_str().unwrap(), "--run", RUN, "--actors", "2"])
+        .args(["train", "--config", config.to_str().unwrap(), "--run", RUN, "--actors", "3"])
         .args(["--total-steps", "10000000", "--listen", &endpoint, "--run-dir", run_dir.to_str().unwrap()])
         .stdout(std::process::Stdio::null())
         .stderr(log)
@@ -124,7 +131,7 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
             .filter(|((k, _), _)| k == "actor")
             .map(|(_, v)| v.get("policy_version").copied().unwrap_or(-1.0))
             .collect();
-        if actors.len() == 2 && actors.iter().all(|v| *v >= 1.0) {
+        if actors.len() == 3 && actors.iter().all(|v| *v >= 1.0) {
             break learner_stat(&s, "policy_version");
         }
         assert!(started.elapsed() < Duration::from_secs(60), "actors never got weights: {s:?}");
@@ -187,7 +194,7 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
     std::thread::sleep(Duration::from_secs(3));
     let s = status(&endpoint);
     eprintln!("after the attack: {s:#?}");
-    assert_eq!(s.keys().filter(|(k, _)| k == "actor").count(), 2, "an actor left: {s:?}\n{}", train_log());
+    assert_eq!(s.keys().filter(|(k, _)| k == "actor").count(), 3, "an actor left: {s:?}\n{}", train_log());
     for reason in ["malformed", "too_large", "other_run", "vector", "non_finite", "action", "wrong_actor"] {
         assert!(learner_stat(&s, &format!("rejected_{reason}")) > 0.0, "nothing counted as {reason}: {s:?}");
     }
@@ -207,22 +214,60 @@ fn a_hostile_bus_neither_stops_nor_poisons_the_run() {
     drop(_impostor);
     runtime.block_on(async { session.close().await }).unwrap();
 
-    // kill -9 an actor: train starts it again and training goes on.
-    let killed = std::process::Command::new("pkill")
-        .args(["-9", "-f", &format!("{}.*--id actor-1", run_dir.display())])
-        .status();
-    let killed_at = Instant::now();
-    assert!(killed.unwrap().success(), "no actor-1 process to kill");
-    let before = learner_stat(&status(&endpoint), "policy_version");
-    loop {
-        let s = status(&endpoint);
-        let back = s.iter().any(|((k, id), v)| k == "actor" && id == "actor-1" && v.contains_key("steps"));
-        if back && learner_stat(&s, "policy_version") > before + 2.0 {
-            eprintln!("actor-1 back and training on {:.1} s after kill -9", killed_at.elapsed().as_secs_f64());
-            break;
+    // kill -9 a random actor, again and again: each time train starts it
+    // again within 10 s and a new policy version follows within one
+    // rollout time + 15 s (the bound).
+    let kills = count(3, 10);
+    // Actors in turn from a random one: train gives up on an actor that dies
+    // 3 times in a row within 20 s of starting (a crash loop), so none is
+    // killed again that soon.
+    let offset = std::process::id() as usize;
+    let mut started: BTreeMap<String, Instant> = BTreeMap::new();
+    for k in 0..kills {
+        let victim = format!("actor-{}", (offset + k) % 3);
+        if let Some(t) = started.get(&victim) {
+            std::thread::sleep(Duration::from_secs(21).saturating_sub(t.elapsed()));
         }
-        assert!(killed_at.elapsed() < Duration::from_secs(60), "no recovery from kill -9: {s:?}\n{}", train_log());
-        std::thread::sleep(Duration::from_millis(500));
+        let before = status(&endpoint);
+        let version_before = learner_stat(&before, "policy_version");
+        let killed = std::process::Command::new("pkill")
+            .args(["-9", "-f", &format!("{}.*--id {victim}( |$)", run_dir.display())])
+            .status();
+        let killed_at = Instant::now();
+        assert!(killed.unwrap().success(), "no {victim} process to kill");
+        let (mut gone, mut back, mut trained) = (false, None, None);
+        while back.is_none() || trained.is_none() {
+            let s = status(&endpoint);
+            let listed = |s: &BTreeMap<(String, String), BTreeMap<String, f64>>| {
+                s.get(&("actor".to_string(), victim.clone())).map(|v| v.get("steps").copied().unwrap_or(0.0))
+            };
+            // Back: live again (its liveliness token) after it was gone, or
+            // with a fresh process's step count.
+            gone |= listed(&s).is_none();
+            let fresh = listed(&s).is_some_and(|n| listed(&before).is_none_or(|b| n < b));
+            if back.is_none() && listed(&s).is_some() && (gone || fresh) {
+                back = Some(killed_at.elapsed());
+            }
+            if trained.is_none() && learner_stat(&s, "policy_version") > version_before {
+                trained = Some(killed_at.elapsed());
+            }
+            assert!(
+                killed_at.elapsed() < Duration::from_secs(60),
+                "kill {k} of {victim}: back {back:?}, new version {trained:?}: {s:?}\n{}",
+                train_log()
+            );
+            std::thread::sleep(Duration::from_millis(250));
+        }
+        let (back, trained) = (back.unwrap(), trained.unwrap());
+        started.insert(victim.clone(), killed_at + back);
+        eprintln!(
+            "kill -9 {} of {kills} ({victim}): back after {:.1} s, a new version after {:.1} s",
+            k + 1,
+            back.as_secs_f64(),
+            trained.as_secs_f64()
+        );
+        assert!(back < Duration::from_secs(10), "{victim} back only after {back:?}");
+        assert!(trained < Duration::from_secs(30), "no new version within a rollout + 15 s: {trained:?}");
     }
 
     // Ctrl-C: the run stops with a checkpoint of finite weights.
@@ -261,7 +306,7 @@ fn a_learner_restarted_under_live_actors_takes_over() {
         )
     };
     let logs = || {
-        ["learner.log", "learner2.log", "actor-0.log"]
+        ["learner.log", "learner2.log", "learner3.log", "learner4.log", "learner5.log", "learner6.log", "actor-0.log"]
             .map(|f| format!("--- {f}\n{}", std::fs::read_to_string(dir.path().join(f)).unwrap_or_default()))
             .join("\n")
     };
@@ -298,21 +343,110 @@ fn a_learner_restarted_under_live_actors_takes_over() {
         }
         t.elapsed()
     };
-    // Past two checkpoints, then SIGKILL: no shutdown, no last checkpoint.
-    wait("10 updates", &|| stats("updates").iter().any(|(k, u)| k == "learner" && u.is_some_and(|u| u >= 10.0)));
-    let _ = learner.0.kill();
-    let _ = learner.0.wait();
-    let (_, _, saved) = segdoom_learner::checkpoint::load(&run_dir, tch::Device::Cpu).unwrap();
-    assert_eq!(saved.epoch, 1);
-    let _learner = role(&["learner", "--run-dir", rd, "--resume"], "learner2.log");
-    let took = wait("the actors acting with epoch 2's weights", &|| {
-        let epochs = stats("epoch");
-        epochs.iter().filter(|(k, e)| k == "actor" && *e == Some(2.0)).count() == 2
-            && epochs.iter().any(|(k, e)| k == "learner" && *e == Some(2.0))
-    });
-    eprintln!("both actors on epoch 2 {:.1} s after the restart", took.as_secs_f64());
-    let after = saved.updates as f64 + 5.0;
-    wait("five updates after the restart", &|| {
-        stats("updates").iter().any(|(k, u)| k == "learner" && u.is_some_and(|u| u >= after))
-    });
+    // Past two checkpoints, then SIGKILL: no shutdown, no last checkpoint;
+    // then --resume, and again.
+    let restarts = count(1, 5);
+    let mut saved_updates = 0;
+    for r in 0..restarts {
+        let want = saved_updates as f64 + 10.0;
+        wait("10 updates", &|| stats("updates").iter().any(|(k, u)| k == "learner" && u.is_some_and(|u| u >= want)));
+        let _ = learner.0.kill();
+        let _ = learner.0.wait();
+        let (_, _, saved) = segdoom_learner::checkpoint::load(&run_dir, tch::Device::Cpu).unwrap();
+        assert_eq!(saved.epoch, r as u64 + 1);
+        saved_updates = saved.updates;
+        learner = role(&["learner", "--run-dir", rd, "--resume"], &format!("learner{}.log", r + 2));
+        let epoch = (r + 2) as f64;
+        let took = wait("the actors acting with the new epoch's weights", &|| {
+            let epochs = stats("epoch");
+            epochs.iter().filter(|(k, e)| k == "actor" && *e == Some(epoch)).count() == 2
+                && epochs.iter().any(|(k, e)| k == "learner" && *e == Some(epoch))
+        });
+        eprintln!("restart {} of {restarts}: both actors on epoch {epoch} {:.1} s after it", r + 1, took.as_secs_f64());
+        assert!(took < Duration::from_secs(60), "new weights reached the actors only after {took:?}");
+        let after = saved.updates as f64 + 5.0;
+        wait("five updates after the restart", &|| {
+            stats("updates").iter().any(|(k, u)| k == "learner" && u.is_some_and(|u| u >= after))
+        });
+    }
+}
+
+/// How many of a fault to inject: the lean count in CI, the full
+/// count under `scripts/faults` (`SEGDOOM_FAULTS_FULL=1`).
+fn count(lean: usize, full: usize) -> usize {
+    if std::env::var_os("SEGDOOM_FAULTS_FULL").is_some() { full } else { lean }
+}
+
+/// A real learner process exits (as a crash would) at failpoint N of its
+/// checkpoint save, for a first save and for a save over two earlier ones:
+/// every time, the run directory then loads a complete checkpoint, the old
+/// one or the new one (told apart by the epoch each start raises), and
+/// never the new one's parts with the old one's.
+#[test]
+fn a_learner_killed_inside_save_leaves_a_complete_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    // The steps of one save (see learner/src/checkpoint.rs): 4 files of 3
+    // quarter-writes + an fsync each, the staging directory's fsync, the
+    // previous checkpoint's removal, two renames and the run directory's
+    // fsync: at most 21. CI tries every seventh; scripts/faults every one.
+    let every = count(7, 1);
+    let learner = |run_dir: &Path, resume: bool, failpoint: Option<usize>| {
+        let log = dir.path().join("learner.log");
+        let mut c = bin();
+        c.args(["learner", "--preset", "cartpole", "--run", "failpoints", "--run-dir"])
+            .arg(run_dir)
+            .args(["--listen", &free_endpoint()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap());
+        if resume {
+            c.arg("--resume");
+        }
+        if let Some(n) = failpoint {
+            c.env("SEGDOOM_CHECKPOINT_FAILPOINT", n.to_string());
+        }
+        let mut child = Reap(c.spawn().unwrap());
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !std::fs::read_to_string(&log).unwrap_or_default().contains("learner starting") {
+            assert!(Instant::now() < deadline, "{}", std::fs::read_to_string(&log).unwrap_or_default());
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let _ = std::process::Command::new("kill").args(["-INT", &child.0.id().to_string()]).status();
+        let code = child.0.wait().unwrap().code();
+        (code, std::fs::read_to_string(&log).unwrap_or_default())
+    };
+    let epoch = |run_dir: &Path| segdoom_learner::checkpoint::load(run_dir, tch::Device::Cpu).map(|(_, _, s)| s.epoch);
+    let mut tried = 0;
+    // A first save (nothing to fall back on: nothing or the new one), a
+    // second (over checkpoint/) and a third (over checkpoint/ and
+    // checkpoint.prev/).
+    for earlier in 0..3u64 {
+        let base = dir.path().join(format!("base-{earlier}"));
+        for i in 0..earlier {
+            assert_eq!(learner(&base, i > 0, None).0, Some(0));
+        }
+        for n in (1..=21).step_by(every) {
+            let run_dir = dir.path().join(format!("save{earlier}-{n}"));
+            if earlier > 0 {
+                let copied = std::process::Command::new("cp").arg("-a").arg(&base).arg(&run_dir).status().unwrap();
+                assert!(copied.success());
+            }
+            let (code, log) = learner(&run_dir, earlier > 0, Some(n));
+            if code == Some(0) {
+                assert_eq!(epoch(&run_dir).unwrap(), earlier + 1, "past the last failpoint");
+                break;
+            }
+            assert_eq!(code, Some(86), "failpoint {n}: {log}");
+            tried += 1;
+            match epoch(&run_dir) {
+                Ok(e) => assert!(e == earlier || e == earlier + 1, "failpoint {n} of save {}: epoch {e}", earlier + 1),
+                Err(e) => assert_eq!(earlier, 0, "failpoint {n}: no complete checkpoint after {earlier} saves: {e}"),
+            }
+            if earlier > 0 && every == 1 {
+                // And the run resumes from it.
+                assert_eq!(learner(&run_dir, true, None).0, Some(0), "resume after failpoint {n}");
+            }
+        }
+    }
+    eprintln!("{tried} learner processes killed inside save; every one left a complete checkpoint");
+    assert!(tried >= 45 / every, "only {tried} failpoints reached");
 }

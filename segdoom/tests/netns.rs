@@ -76,6 +76,14 @@ impl Hosts {
         Command::new("ip").args(["netns", "exec", &self.names[host], "env", "-i", BIN]).args(args).output().unwrap()
     }
 
+    /// Takes the hub's end of actor host `host`'s link down (a partition)
+    /// or up again (healed).
+    fn link(&self, host: usize, up: bool) {
+        let p = self.names[0].trim_end_matches("-hub");
+        let dev = format!("{p}h{}", host - 1);
+        sh(&["-n", &self.names[0], "link", "set", &dev, if up { "up" } else { "down" }]);
+    }
+
     /// Every TCP listener of `host` (`ss -ltnp`).
     fn listeners(&self, host: usize) -> Vec<String> {
         let out = Command::new("ip").args(["netns", "exec", &self.names[host], "ss", "-Hltnp"]).output().unwrap();
@@ -238,4 +246,60 @@ fn a_run_spread_over_three_hosts_trains() {
     }
     let hub = hosts.listeners(0);
     assert!(hub.iter().any(|l| l.contains(&format!("{HUB1}:7447"))), "the router listens on the hub: {hub:?}");
+
+    // Partitions: actor host 2 cut off from the router and healed. The run
+    // never stalls (the learner goes on without it once zenoh's lease, 10 s,
+    // says it is gone), and it is back in training within the lease + 5 s
+    // of healing. CI cuts it once for 15 s; scripts/faults for 2, 15, 60 s.
+    let full = std::env::var_os("SEGDOOM_FAULTS_FULL").is_some();
+    let cuts: &[u64] = if full { &[2, 15, 60] } else { &[15] };
+    let learner_updates = |doc: &serde_json::Value| {
+        roles(doc).iter().find(|r| r.0 == "learner").and_then(|r| r.2["updates"].as_f64()).unwrap_or(0.0)
+    };
+    let learner_version = |doc: &serde_json::Value| {
+        roles(doc).iter().find(|r| r.0 == "learner").and_then(|r| r.2["policy_version"].as_f64()).unwrap_or(0.0)
+    };
+    let actor_versions = |doc: &serde_json::Value| -> Vec<f64> {
+        roles(doc).iter().filter(|r| r.0 == "actor").map(|r| r.2["policy_version"].as_f64().unwrap_or(-1.0)).collect()
+    };
+    for &secs in cuts {
+        let before = status(&hosts, 1, &r1, &[], "5").expect("status before the cut");
+        let cut_at = Instant::now();
+        hosts.link(2, false);
+        // While it lasts, from the other actor host: updates go on (once the
+        // lease has run out, for cuts longer than it).
+        let (mut during, mut version) = (learner_updates(&before), learner_version(&before));
+        while cut_at.elapsed() < Duration::from_secs(secs) {
+            if let Some(doc) = status(&hosts, 1, &r1, &[], "2") {
+                during = during.max(learner_updates(&doc));
+                version = version.max(learner_version(&doc));
+            }
+            std::thread::sleep(Duration::from_millis(500));
+        }
+        hosts.link(2, true);
+        let healed = Instant::now();
+        hosts.assert_running(&logs);
+        if secs >= 15 {
+            assert!(during > learner_updates(&before), "the run stalled during a {secs} s partition");
+        }
+        // Back: both actors live and each acting with a version newer than
+        // the learner's at the heal.
+        let back = loop {
+            let doc = status(&hosts, 1, &r1, &[], "2");
+            if let Some(doc) = &doc {
+                let versions = actor_versions(doc);
+                if versions.len() == 2 && versions.iter().all(|v| *v > version) && learner_updates(doc) > during + 1.0 {
+                    break healed.elapsed();
+                }
+            }
+            assert!(healed.elapsed() < Duration::from_secs(60), "not back 60 s after a {secs} s partition: {doc:?}");
+            std::thread::sleep(Duration::from_millis(500));
+        };
+        println!(
+            "partition {secs} s: updates {} -> {during} during it; both actors training again {:.1} s after healing",
+            learner_updates(&before),
+            back.as_secs_f64()
+        );
+        assert!(back < Duration::from_secs(15), "back only {back:?} after healing a {secs} s partition");
+    }
 }
