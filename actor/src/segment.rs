@@ -5,7 +5,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use prost::Message;
 use zenoh::Wait;
@@ -83,7 +83,12 @@ impl SegmentClient {
             rgb: vec![encode_image(ImageCodec::Lz4, rgb, height, width, 3)?],
         }
         .encode_to_vec();
-        for attempt in 1..=self.attempts {
+        // Overload replies do not use up attempts, but the whole wait stays
+        // within what the attempts would have taken.
+        let budget = Instant::now() + self.timeout * self.attempts;
+        let mut attempt = 0;
+        while attempt < self.attempts {
+            attempt += 1;
             let replies = self
                 .session
                 .get(self.key.clone())
@@ -91,6 +96,7 @@ impl SegmentClient {
                 .timeout(self.timeout)
                 .wait()
                 .map_err(|e| Error::Bus(e.to_string()))?;
+            let mut overloaded = false;
             while let Ok(reply) = replies.recv() {
                 let Ok(sample) = reply.result() else { continue };
                 let Ok(r) = segdoom_proto::decode::<SegmentReply>(&sample.payload().to_bytes()) else {
@@ -100,7 +106,19 @@ impl SegmentClient {
                 if r.request_id != request_id {
                     continue;
                 }
+                // An overloaded service (a full queue, a passed deadline)
+                // is asked again, as one that did not answer is.
+                if r.error.starts_with(OVERLOADED) {
+                    tracing::warn!(key = %self.key, attempt, "{}", r.error);
+                    overloaded = true;
+                    break;
+                }
                 return mask_of(&r, height, width);
+            }
+            if overloaded && Instant::now() < budget {
+                attempt -= 1;
+                std::thread::sleep(Duration::from_millis(50 + u64::from(self.next_id.load(Ordering::Relaxed) % 200)));
+                continue;
             }
             tracing::warn!(
                 key = %self.key,
@@ -113,14 +131,18 @@ impl SegmentClient {
             );
         }
         Err(Error::Segment(format!(
-            "the segmentation service on {} did not answer {} requests of {:.1} s each; start `segdoom segmenter \
-             serve` for this run, or set ss_source = \"ground_truth\"",
+            "the segmentation service on {} did not answer (or was overloaded for) {} requests of {:.1} s each; \
+             start `segdoom segmenter serve` for this run, or set ss_source = \"ground_truth\"",
             self.key,
             self.attempts,
             self.timeout.as_secs_f64()
         )))
     }
 }
+
+/// How the segmentation service's errors for an overload begin (a full
+/// queue, a passed deadline): worth asking again, unlike a refused frame.
+pub const OVERLOADED: &str = "segmenter overloaded";
 
 fn mask_of(r: &SegmentReply, height: u32, width: u32) -> Result<Vec<u8>> {
     if !r.error.is_empty() {

@@ -1,8 +1,9 @@
 //! `segdoom certs`: a CA and one certificate per role kind for `--tls`, so a
 //! cluster needs no openssl. The common name of each certificate is its
 //! role, which the router's access control matches
-//! ([`segdoom_common::tls::access_control`]); every certificate names the
-//! hosts given (and loopback), so any role can also listen where asked.
+//! ([`segdoom_common::tls::access_control`]). Only the router's certificate
+//! names the hosts given (and loopback) and may serve TLS; the others are
+//! client certificates.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -36,8 +37,9 @@ pub struct Written {
 }
 
 /// Writes `ca.pem`, `ca.key` and `<role>.pem`/`<role>.key` for every
-/// [`Role`] into `out`, valid for `hosts` (DNS names or IP addresses) plus
-/// `localhost`, `127.0.0.1` and `::1`. Refuses to overwrite unless `force`.
+/// [`Role`] into `out`; the router's is valid for `hosts` (DNS names or IP
+/// addresses) plus `localhost`, `127.0.0.1` and `::1`. Refuses to overwrite
+/// unless `force`.
 pub fn make(out: &Path, hosts: &[String], force: bool) -> Result<Written> {
     let mut names: Vec<String> = vec!["localhost".into(), "127.0.0.1".into(), "::1".into()];
     for h in hosts.iter().flat_map(|h| h.split(',')).map(str::trim).filter(|h| !h.is_empty()) {
@@ -79,12 +81,19 @@ pub fn make(out: &Path, hosts: &[String], force: bool) -> Result<Written> {
     let issuer = Issuer::new(ca, ca_key);
 
     for role in Role::ALL {
-        let mut p = dated(CertificateParams::new(names.clone()).map_err(cert_error)?);
+        // Only the router serves TLS: the others' certificates name no host
+        // and cannot serve, so a role's key cannot pose as the router.
+        let router = role == Role::Router;
+        let sans = if router { names.clone() } else { Vec::new() };
+        let mut p = dated(CertificateParams::new(sans).map_err(cert_error)?);
         p.distinguished_name = DistinguishedName::new();
         p.distinguished_name.push(DnType::CommonName, role.as_str());
         p.key_usages = vec![KeyUsagePurpose::DigitalSignature, KeyUsagePurpose::KeyEncipherment];
-        // Roles are TLS clients of the router, and any of them may listen.
-        p.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth];
+        p.extended_key_usages = if router {
+            vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth]
+        } else {
+            vec![ExtendedKeyUsagePurpose::ClientAuth]
+        };
         p.use_authority_key_identifier_extension = true;
         let key = KeyPair::generate().map_err(cert_error)?;
         let cert = p.signed_by(&key, &issuer).map_err(cert_error)?;

@@ -65,6 +65,12 @@ pub struct SegmenterSection {
     pub max_wait_ms: Option<f64>,
     /// Compute in bfloat16.
     pub bf16: bool,
+    /// MiB of requests queued at most; what does not fit is answered with
+    /// an error at once [default: 256].
+    pub queue_mib: Option<u32>,
+    /// Milliseconds a request may wait before it is answered with an error
+    /// instead [default: 4000, below the actors' 5 s `segment_timeout_s`].
+    pub request_timeout_ms: Option<u64>,
 }
 
 /// `segdoom recorder` settings; its flags override them.
@@ -75,6 +81,11 @@ pub struct RecorderSection {
     pub out: Option<PathBuf>,
     /// Viewer images for every n-th step only [default: 1].
     pub image_every: Option<u32>,
+    /// Record rollout chunks too (the bulk of a run's traffic; off by default).
+    pub rollouts: bool,
+    /// MiB of messages queued for the writer at most; what does not fit is
+    /// dropped and counted, never waited for [default: 256].
+    pub queue_mib: Option<u32>,
 }
 
 /// A run: every role's settings.

@@ -95,6 +95,16 @@ pub struct BusConfig {
     pub tls: Option<PathBuf>,
 }
 
+/// Every string in a zenoh endpoint list (a list, or one list per mode).
+fn endpoints_in(v: &serde_json::Value) -> Vec<&str> {
+    match v {
+        serde_json::Value::String(s) => vec![s.as_str()],
+        serde_json::Value::Array(a) => a.iter().flat_map(endpoints_in).collect(),
+        serde_json::Value::Object(o) => o.values().flat_map(endpoints_in).collect(),
+        _ => Vec::new(),
+    }
+}
+
 /// A free TCP endpoint on loopback for a session of our own to listen on.
 pub fn free_loopback_endpoint() -> Result<String> {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
@@ -240,7 +250,39 @@ impl BusArgs {
                 "with --tls every endpoint is tls/HOST:PORT, not {bad}: plain TCP would bypass the certificates"
             )));
         }
+        if self.tls.is_some() && mode == Some(Mode::Peer) {
+            return Err(Error::BusConfig(
+                "--tls with --mode peer: peers would talk past the router's access control; use client (the \
+                 default with --tls) or router"
+                    .into(),
+            ));
+        }
         let list = |v: &[String]| serde_json::to_string(v).unwrap_or_default();
+        // What a --zenoh-config file leaves at zenoh's own defaults (every
+        // interface, multicast on) gets ours, as without a file.
+        // (A file's missing keys read as a parsed empty file's, which is not
+        // quite `Config::default()`.)
+        let zenoh_default = zenoh::Config::from_json5("{}").unwrap_or_default();
+        let unset =
+            |config: &zenoh::Config, key: &str| file && config.get_json(key).ok() == zenoh_default.get_json(key).ok();
+        let file_mode = match config.get_json("mode").unwrap_or_default().trim_matches('"') {
+            "router" => Mode::Router,
+            "client" => Mode::Client,
+            _ => Mode::Peer,
+        };
+        let listen = if listen.is_empty() && unset(&config, "listen/endpoints") {
+            match mode.or(Some(file_mode)) {
+                Some(Mode::Peer) => vec![format!("{scheme}/127.0.0.1:0")],
+                Some(Mode::Router) => vec![format!("{scheme}/{DEFAULT_ROUTER}")],
+                _ => Vec::new(),
+            }
+        } else {
+            listen
+        };
+        let multicast_unset = unset(&config, "scouting/multicast/enabled");
+        let mut set = |key: &str, value: String| {
+            config.insert_json5(key, &value).map_err(|e| Error::BusConfig(format!("{key} = {value}: {e}")))
+        };
         if !connect.is_empty() || !file {
             set("connect/endpoints", list(&connect))?;
         }
@@ -249,7 +291,7 @@ impl BusArgs {
         }
         if self.multicast_scouting {
             set("scouting/multicast/enabled", "true".into())?;
-        } else if self.no_multicast_scouting || !file {
+        } else if self.no_multicast_scouting || !file || multicast_unset {
             set("scouting/multicast/enabled", "false".into())?;
         }
         if let Some(n) = self.max_message_bytes {
@@ -266,6 +308,18 @@ impl BusArgs {
             }
             if mode == Some(Mode::Router) {
                 set("access_control", crate::tls::access_control().to_string())?;
+            }
+            // A --zenoh-config file's endpoints too: one plain listener
+            // would let anyone in without a certificate.
+            for key in ["listen/endpoints", "connect/endpoints"] {
+                let json: serde_json::Value =
+                    config.get_json(key).ok().and_then(|j| serde_json::from_str(&j).ok()).unwrap_or_default();
+                if let Some(bad) = endpoints_in(&json).into_iter().find(|e| !e.starts_with("tls/")) {
+                    return Err(Error::BusConfig(format!(
+                        "with --tls every endpoint is tls/HOST:PORT, not {bad} ({key}): plain TCP would bypass the \
+                         certificates"
+                    )));
+                }
             }
         }
         Ok(config)
@@ -376,6 +430,27 @@ mod tests {
         let plain = BusArgs { connect: vec!["tcp/10.0.0.5:7447".into()], ..tls };
         let err = plain.zenoh_config().expect_err("tcp with --tls");
         assert!(err.to_string().contains("tls/HOST:PORT"), "{err}");
+    }
+
+    #[test]
+    fn a_config_file_keeps_the_secure_defaults_it_does_not_change() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("z.json5");
+        std::fs::write(&file, "{ mode: \"peer\" }").unwrap();
+        let args = BusArgs { zenoh_config: Some(file.clone()), ..BusArgs::default() };
+        let c = args.zenoh_config().unwrap();
+        assert_eq!(get(&c, "listen/endpoints"), "[\"tcp/127.0.0.1:0\"]");
+        assert_eq!(get(&c, "scouting/multicast/enabled"), "false");
+        // With --tls, a plain listener in the file is refused, and so is peer mode.
+        std::fs::write(&file, "{ listen: { endpoints: [\"tcp/0.0.0.0:7447\"] } }").unwrap();
+        for f in ["ca.pem", "router.pem", "router.key"] {
+            std::fs::write(dir.path().join(f), "x").unwrap();
+        }
+        let tls = BusArgs { mode: Some(Mode::Router), tls: Some(dir.path().into()), ..args };
+        let err = tls.zenoh_config().expect_err("a tcp listener with --tls");
+        assert!(err.to_string().contains("tcp/0.0.0.0:7447"), "{err}");
+        let peer = BusArgs { mode: Some(Mode::Peer), zenoh_config: None, ..tls };
+        assert!(peer.zenoh_config().expect_err("peer with --tls").to_string().contains("--mode peer"));
     }
 
     #[test]

@@ -5,9 +5,9 @@
 //! every session shows its role's certificate and checks the peer's against
 //! the CA, so a process without one cannot connect at all. Every role but
 //! the router is then a client of the router, because zenoh's access control
-//! runs in the router: [`access_control`] lets only the learner put on
-//! `weights` or answer `weights/latest`, only actors put on `rollout/*`, and
-//! only each kind hold its own liveliness tokens. Ids within a kind still
+//! runs in the router: [`access_control`] denies by default and lets only
+//! the learner put on `weights` or answer `weights/latest`, only actors put
+//! on `rollout/*`, and only each kind hold its own liveliness tokens. Ids within a kind still
 //! come from the key, as without TLS (actors' replicas share one
 //! certificate).
 
@@ -88,33 +88,85 @@ pub fn zenoh_settings(dir: &Path, role: Role) -> Result<Vec<(&'static str, Strin
     ])
 }
 
-/// The router's access control: every message is allowed but these, which
-/// only their owner may send (a deny rule for every other role kind).
+/// The router's access control. Everything is denied but what each role
+/// kind does (zenoh matches an allow rule only when its key expression
+/// includes the message's, so a wildcard put such as `segdoom/r/**` is
+/// refused too, and a certificate of no known role gets nothing):
+///
+/// - every kind may subscribe, query, watch liveliness, and put and serve
+///   its `stats`, `episode` and `capture` messages;
+/// - only the learner puts `weights` and serves `weights/latest`; only
+///   actors put `rollout/*`; only segmenters serve `segment`; each kind
+///   holds only its own liveliness tokens;
+/// - whatever the router lets in may go out to every certified role.
 pub fn access_control() -> serde_json::Value {
-    use Role::{Actor, Learner, Observer, Recorder, Segmenter};
-    let others = |owner: Role| -> Vec<&'static str> {
-        [Learner, Actor, Segmenter, Recorder, Observer].into_iter().filter(|r| *r != owner).map(Role::as_str).collect()
-    };
-    let rule = |id: &str, messages: &[&str], keys: &[&str]| serde_json::json!({ "id": id, "permission": "deny", "flows": ["ingress"], "messages": messages, "key_exprs": keys });
+    let rule = |id: String, flows: &[&str], messages: &[&str], keys: Vec<String>| serde_json::json!({ "id": id, "permission": "allow", "flows": flows, "messages": messages, "key_exprs": keys });
+    let kinds: Vec<Role> = Role::ALL.into_iter().filter(|r| *r != Role::Router).collect();
+    let mut rules = vec![
+        rule("out".into(), &["egress"], &ALL_MESSAGES, vec!["segdoom/**".into()]),
+        rule(
+            "watch".into(),
+            &["ingress"],
+            &["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"],
+            vec!["segdoom/**".into()],
+        ),
+        rule(
+            "report".into(),
+            &["ingress"],
+            &["put", "declare_queryable", "reply"],
+            ["stats", "episode", "capture"].iter().map(|k| format!("segdoom/*/{k}/*")).collect(),
+        ),
+    ];
+    let mut policies = vec![serde_json::json!({
+        "id": "every-role",
+        "rules": ["out", "watch", "report"],
+        "subjects": kinds.iter().map(|r| r.as_str()).collect::<Vec<_>>(),
+    })];
+    for kind in &kinds {
+        let k = kind.as_str();
+        let mut own = vec![format!("{k}-token")];
+        rules.push(rule(
+            format!("{k}-token"),
+            &["ingress"],
+            &["liveliness_token", "reply"],
+            vec![format!("segdoom/*/alive/{k}/*")],
+        ));
+        let extra: Option<(&[&str], Vec<String>)> = match kind {
+            Role::Learner => Some((
+                &["put", "declare_queryable", "reply"],
+                vec!["segdoom/*/weights".into(), "segdoom/*/weights/latest".into()],
+            )),
+            Role::Actor => Some((&["put"], vec!["segdoom/*/rollout/*".into()])),
+            Role::Segmenter => Some((&["declare_queryable", "reply"], vec!["segdoom/*/segment".into()])),
+            _ => None,
+        };
+        if let Some((messages, keys)) = extra {
+            rules.push(rule(format!("{k}-own"), &["ingress"], messages, keys));
+            own.push(format!("{k}-own"));
+        }
+        policies.push(serde_json::json!({ "id": format!("only-{k}"), "rules": own, "subjects": [k] }));
+    }
     serde_json::json!({
         "enabled": true,
-        "default_permission": "allow",
-        "rules": [
-            // Publishing weights, serving them, and replies to a weights query.
-            rule("learner-weights", &["put", "delete", "declare_queryable", "reply"], &["segdoom/*/weights", "segdoom/*/weights/**"]),
-            rule("learner-token", &["liveliness_token"], &["segdoom/*/alive/learner/**"]),
-            rule("actor-rollouts", &["put", "delete"], &["segdoom/*/rollout/**"]),
-            rule("actor-token", &["liveliness_token"], &["segdoom/*/alive/actor/**"]),
-        ],
-        "subjects": Role::ALL.iter().filter(|r| **r != Role::Router).map(|r| serde_json::json!({
-            "id": r.as_str(), "cert_common_names": [r.as_str()],
-        })).collect::<Vec<_>>(),
-        "policies": [
-            { "id": "only-the-learner", "rules": ["learner-weights", "learner-token"], "subjects": others(Learner) },
-            { "id": "only-actors", "rules": ["actor-rollouts", "actor-token"], "subjects": others(Actor) },
-        ],
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": kinds.iter().map(|r| serde_json::json!({ "id": r.as_str(), "cert_common_names": [r.as_str()] })).collect::<Vec<_>>(),
+        "policies": policies,
     })
 }
+
+/// Every message kind zenoh's access control filters.
+const ALL_MESSAGES: [&str; 9] = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "declare_queryable",
+    "reply",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+];
 
 #[cfg(test)]
 mod tests {
@@ -131,8 +183,7 @@ mod tests {
         let mut config = zenoh::Config::default();
         config.insert_json5("access_control", &access_control().to_string()).expect("zenoh parses the ACL");
         let acl = access_control();
-        // Every policy names only subjects that exist, never the learner
-        // for its own keys.
+        // Every policy names only subjects that exist.
         let subjects: Vec<&str> =
             acl["subjects"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap()).collect();
         for p in acl["policies"].as_array().unwrap() {
@@ -140,7 +191,27 @@ mod tests {
                 assert!(subjects.contains(&s.as_str().unwrap()));
             }
         }
-        assert!(!acl["policies"][0]["subjects"].as_array().unwrap().contains(&"learner".into()));
-        assert!(!acl["policies"][1]["subjects"].as_array().unwrap().contains(&"actor".into()));
+        // Only the learner's own policy allows putting weights; only actors'
+        // rollouts; and nothing is allowed to a certificate of no role.
+        let rules = acl["rules"].as_array().unwrap();
+        let allows = |subject: &str, key: &str| {
+            acl["policies"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|p| p["subjects"].as_array().unwrap().contains(&subject.into()))
+                .any(|p| {
+                    p["rules"].as_array().unwrap().iter().any(|id| {
+                        let rule = rules.iter().find(|x| x["id"] == *id).unwrap();
+                        rule["flows"] == serde_json::json!(["ingress"])
+                            && rule["messages"].as_array().unwrap().contains(&"put".into())
+                            && rule["key_exprs"].as_array().unwrap().contains(&key.into())
+                    })
+                })
+        };
+        assert!(allows("learner", "segdoom/*/weights") && !allows("actor", "segdoom/*/weights"));
+        assert!(allows("actor", "segdoom/*/rollout/*") && !allows("learner", "segdoom/*/rollout/*"));
+        assert!(!allows("router", "segdoom/*/stats/*"));
+        assert_eq!(acl["default_permission"], "deny");
     }
 }

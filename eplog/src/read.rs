@@ -1,8 +1,9 @@
 //! Reading episode logs back.
 //!
-//! A file is read linearly, so a file cut off by a crash (no summary, no
-//! footer, a half-written chunk) still yields every message of its complete
-//! chunks, with a warning. Anything that is not a segdoom log gets an error
+//! A file is read linearly, so a file cut off by a crash or a full disk (no
+//! summary, no footer, a half-written chunk, or nothing after its last
+//! complete chunk) still yields every message of its complete chunks, with a
+//! warning, and [`LogFile::truncated`] says why. Anything that is not a segdoom log gets an error
 //! naming the file: not MCAP, a channel without a schema, a schema that is not
 //! protobuf, or a message type segdoom does not know.
 
@@ -113,6 +114,13 @@ impl LogFile {
                     Cow::Owned(v) => v,
                 },
             });
+        }
+        // A finished file ends with its footer and the magic; one that
+        // stops at a record boundary (a failed write cut back to its last
+        // complete chunk, or a kill right after a flush) reads without an
+        // error, but it is cut off all the same.
+        if truncated.is_none() && !bytes[MAGIC.len()..].ends_with(MAGIC) {
+            truncated = Some("no summary or footer after its last complete chunk".into());
         }
         if let Some(why) = &truncated {
             tracing::warn!(

@@ -7,13 +7,17 @@
 //! - zstd chunks, each closed and flushed to the file once it holds
 //!   `chunk_bytes` (or when [`LogWriter::flush`] is called), so a `kill -9`
 //!   loses at most the open chunk;
+//! - a write that fails (a full disk) ends the file where its last complete
+//!   chunk ends: it is cut back to that length, so it reads to there (see
+//!   [`crate::read`]) with nothing half-written after it
+//!   ([`LogWriter::abandon`]);
 //! - files rotate after `rotate_bytes` or `rotate_episodes` finished episodes;
 //! - metadata `segdoom` (run, config, map, git revision, policy versions seen,
 //!   message counts) is written when a file is finished.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs::File;
-use std::io::BufWriter;
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use prost::Message;
@@ -102,6 +106,8 @@ struct OpenFile {
     schemas: HashMap<&'static str, u16>,
     channels: HashMap<String, u16>,
     sequence: u32,
+    /// The file's length after its last complete chunk (0: nothing readable yet).
+    good: u64,
     bytes: u64,
     unflushed: u64,
     episodes: u64,
@@ -117,6 +123,7 @@ pub struct LogWriter {
     next_index: u32,
     policy_versions: BTreeSet<u64>,
     stats: WriteStats,
+    ended: Option<PathBuf>,
 }
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
@@ -124,7 +131,21 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
 }
 
 fn mcap_err(path: &Path) -> impl Fn(mcap::McapError) -> Error + '_ {
-    move |e| Error::Io { path: path.to_path_buf(), message: e.to_string() }
+    move |e| Error::Io { path: path.to_path_buf(), message: describe(&e) }
+}
+
+/// An error with its sources ("I/O error ...: No space left on device").
+fn describe(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        let text = s.to_string();
+        if !out.ends_with(&text) {
+            out = format!("{out}: {text}");
+        }
+        source = s.source();
+    }
+    out
 }
 
 /// The git revision segdoom was built from.
@@ -142,6 +163,7 @@ impl LogWriter {
             next_index: 0,
             policy_versions: BTreeSet::new(),
             stats: WriteStats::default(),
+            ended: None,
         })
     }
 
@@ -165,14 +187,24 @@ impl LogWriter {
                 }
             };
             let file = File::create(&path).map_err(io_err(&path))?;
-            let writer = mcap::WriteOptions::new()
+            let opened = mcap::WriteOptions::new()
                 .compression(Some(mcap::Compression::Zstd))
                 .compression_level(self.options.zstd_level)
                 .chunk_size(None)
                 .profile("")
                 .library(format!("segdoom {} ({GIT_REVISION})", env!("CARGO_PKG_VERSION")))
                 .create(BufWriter::with_capacity(1 << 20, file))
-                .map_err(mcap_err(&path))?;
+                .and_then(|mut w| w.flush().map(|()| w));
+            let writer = match opened {
+                Ok(w) => w,
+                Err(e) => {
+                    // Not even the header fits: no file is better than an empty one.
+                    let _ = std::fs::remove_file(&path);
+                    return Err(mcap_err(&path)(e));
+                }
+            };
+            // The magic and header are on disk: a reader takes it from here.
+            let good = std::fs::metadata(&path).map_or(0, |m| m.len());
             tracing::info!(file = %path.display(), "recording");
             self.open = Some(OpenFile {
                 path,
@@ -180,6 +212,7 @@ impl LogWriter {
                 schemas: HashMap::new(),
                 channels: HashMap::new(),
                 sequence: 0,
+                good,
                 bytes: 0,
                 unflushed: 0,
                 episodes: 0,
@@ -245,14 +278,71 @@ impl LogWriter {
     /// Closes the open chunk and flushes it to the file.
     pub fn flush(&mut self) -> Result<()> {
         if let Some(f) = self.open.as_mut() {
-            f.writer.flush().map_err(mcap_err(&f.path))?;
-            f.unflushed = 0;
+            flush_chunk(f)?;
         }
         Ok(())
     }
 
+    /// Ends the open file where its last complete chunk ends, after a write
+    /// failed (a full disk): whatever went after it is cut off, so the file
+    /// reads to there and no further (without a summary: readers say it
+    /// ends early). Returns the file (counted in [`WriteStats::files`]), or
+    /// `None` when none was open; a file with nothing readable is removed.
+    pub fn abandon(&mut self) -> Option<PathBuf> {
+        let f = self.open.take()?;
+        Some(self.cut(f))
+    }
+
+    fn cut(&mut self, f: OpenFile) -> PathBuf {
+        let OpenFile { path, writer, good, .. } = f;
+        // Dropping the writer tries to finish the file; whatever that wrote
+        // goes with the rest.
+        drop(writer);
+        self.cut_at(path, good)
+    }
+
+    /// The last file a failure ended at its last complete chunk.
+    pub fn ended_file(&self) -> Option<&Path> {
+        self.ended.as_deref()
+    }
+
+    fn cut_at(&mut self, path: PathBuf, good: u64) -> PathBuf {
+        let cut = std::fs::OpenOptions::new().write(true).open(&path).and_then(|file| file.set_len(good));
+        if let Err(e) = cut {
+            tracing::warn!(file = %path.display(), "cannot cut the file back to its last complete chunk: {e}");
+        }
+        if good == 0 {
+            let _ = std::fs::remove_file(&path);
+        } else {
+            self.stats.files.push(path.clone());
+        }
+        tracing::warn!(file = %path.display(), bytes = good, "file ended at its last complete chunk");
+        self.ended = Some(path.clone());
+        path
+    }
+
     fn finish_file(&mut self) -> Result<()> {
         let Some(mut f) = self.open.take() else { return Ok(()) };
+        if let Err(e) = self.write_summary(&mut f) {
+            self.cut(f);
+            return Err(e);
+        }
+        let OpenFile { path, writer, good, episodes, .. } = f;
+        // The summary may still sit in the buffer: flushed here, where an
+        // error (a full disk) is seen, not on drop, where it would be lost.
+        if let Err(e) = writer.into_inner().flush() {
+            let e = io_err(&path)(e);
+            self.cut_at(path, good);
+            return Err(e);
+        }
+        tracing::info!(file = %path.display(), episodes, "finished");
+        self.stats.files.push(path);
+        Ok(())
+    }
+
+    /// The last chunk, the `segdoom` metadata, the summary and the footer.
+    fn write_summary(&self, f: &mut OpenFile) -> Result<()> {
+        flush_chunk(f)?;
         let mut metadata = self.options.metadata.clone();
         metadata.insert("git_revision".into(), GIT_REVISION.into());
         metadata.insert(
@@ -267,9 +357,14 @@ impl LogWriter {
             .write_metadata(&mcap::records::Metadata { name: "segdoom".into(), metadata })
             .map_err(mcap_err(&f.path))?;
         f.writer.finish().map_err(mcap_err(&f.path))?;
-        tracing::info!(file = %f.path.display(), episodes = f.episodes, "finished");
-        self.stats.files.push(f.path);
         Ok(())
+    }
+
+    /// Finishes the open file (summary, metadata, footer), if one is open;
+    /// the next message opens a new one. A failure ends the file at its last
+    /// complete chunk ([`LogWriter::abandon`]).
+    pub fn close(&mut self) -> Result<()> {
+        self.finish_file()
     }
 
     /// Finishes the open file (summary, metadata, footer) and returns the stats.
@@ -277,6 +372,15 @@ impl LogWriter {
         self.finish_file()?;
         Ok(std::mem::take(&mut self.stats))
     }
+}
+
+/// Closes the open chunk, flushes it, and notes where the file's complete
+/// chunks end.
+fn flush_chunk(f: &mut OpenFile) -> Result<()> {
+    f.writer.flush().map_err(mcap_err(&f.path))?;
+    f.unflushed = 0;
+    f.good = std::fs::metadata(&f.path).map_err(io_err(&f.path))?.len();
+    Ok(())
 }
 
 fn channel_for(file: &mut OpenFile, topic: &str, kind: &'static str) -> Result<u16> {
@@ -397,6 +501,33 @@ mod tests {
         assert_eq!(first.of_type("foxglove.RawImage").count(), 2, "steps 0 and 4");
         assert_eq!(first.of_type("foxglove.CompressedImage").count(), 2);
         assert_eq!(first.metadata.get("episodes_finished").map(String::as_str), Some("1"));
+    }
+
+    #[test]
+    fn an_abandoned_file_reads_to_its_last_complete_chunk() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = LogWriter::create(dir.path(), "t", WriterOptions::default()).unwrap();
+        for step in 0..3 {
+            w.write("segdoom/r/capture/a", u64::from(step), &frame(step)).unwrap();
+        }
+        w.flush().unwrap();
+        // Half a chunk after the last flush, some of it on disk already.
+        for step in 3..6 {
+            w.write("segdoom/r/capture/a", u64::from(step), &frame(step)).unwrap();
+        }
+        let path = w.abandon().unwrap();
+        assert_eq!(w.ended_file(), Some(path.as_path()));
+        assert!(w.abandon().is_none(), "nothing open any more");
+        let log = LogFile::open(&path).unwrap();
+        assert!(log.truncated.is_some(), "cut off: no summary");
+        let steps: Vec<u32> =
+            log.of_type("segdoom.v1.CaptureFrame").map(|m| m.decode::<CaptureFrame>().unwrap().step).collect();
+        assert_eq!(steps, [0, 1, 2]);
+        // The next message opens a new file; finishing it works as ever.
+        w.write("segdoom/r/capture/a", 9, &frame(9)).unwrap();
+        let stats = w.finish().unwrap();
+        assert_eq!(stats.files.len(), 2);
+        assert!(LogFile::open(&stats.files[1]).unwrap().truncated.is_none(), "a finished file is whole");
     }
 }
 

@@ -8,7 +8,7 @@ use anyhow::{Context, bail};
 use segdoom_cluster::args::RunArgs;
 use segdoom_cluster::config::{Maps, Source};
 use segdoom_common::bus::BusArgs;
-use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
+use segdoom_common::keys::{ComponentId, ComponentKind, RunId};
 use segdoom_common::presence::Presence;
 use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
 use segdoom_eplog::read::{LogFile, LogMessage};
@@ -24,8 +24,9 @@ pub struct RecorderArgs {
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
     /// The run config (its `run`, `[recorder]` and `[bus]`; its text goes
-    /// into each file's metadata), the run to record (`segdoom/<run>/**`;
-    /// without --run, --config or --preset: every run, `segdoom/**`), the bus.
+    /// into each file's metadata), the run to record (its weights, episode
+    /// summaries, captures and stats; without --run, --config or --preset:
+    /// those of every run), the bus.
     #[command(flatten)]
     run: RunArgs,
     /// Viewer image channels beside each capture channel: all (RGB and
@@ -53,6 +54,15 @@ pub struct RecorderArgs {
     /// This recorder's id (its liveliness and stats on the run, with --run).
     #[arg(long, default_value = "recorder")]
     id: String,
+    /// Record the rollout chunks too (segdoom/<run>/rollout/*): most of a
+    /// training run's traffic, and only `replay publish` reads them back.
+    #[arg(long)]
+    rollouts: bool,
+    /// MiB of messages waiting for the disk at most: what does not fit is
+    /// dropped and counted (dropped_queue_full), so a slow disk never slows
+    /// the publishers [default: 256].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    queue_mib: Option<u32>,
 }
 
 /// Runs the recorder until Ctrl-C/SIGTERM (or `--messages`).
@@ -65,10 +75,10 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
     let Some(out) = args.out.clone().or(section.out) else {
         bail!("say where the files go: --out DIR (or `out` in the run config's [recorder])");
     };
-    let key = match &run {
-        Some(r) => keys::run_all(&RunId::new(r.clone())?)?.to_string(),
-        None => "segdoom/**".into(),
-    };
+    let run_id = run.clone().map(RunId::new).transpose()?;
+    let key_exprs = segdoom_eplog::recorder::key_exprs(run_id.as_ref(), args.rollouts || section.rollouts);
+    let queue_mib = args.queue_mib.or(section.queue_mib).unwrap_or(segdoom_eplog::recorder::DEFAULT_QUEUE_MIB);
+    let queue_bytes = (queue_mib as usize) << 20;
     let mut metadata = BTreeMap::new();
     metadata.insert("run".into(), run.clone().unwrap_or_else(|| "*".into()));
     if let Some(path) = &r.config {
@@ -98,7 +108,8 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
     let writer = LogWriter::create(&out, &prefix, options)?;
     let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let report = runtime.block_on(async {
-        let session = args.run.bus(&loaded.config).open_patiently(crate::roles_cmd::BUS_PATIENCE).await?;
+        let bus = args.run.bus(&loaded.config).as_role(segdoom_common::tls::Role::Recorder);
+        let session = bus.open_patiently(crate::roles_cmd::BUS_PATIENCE).await?;
         let (trigger, shutdown) = Shutdown::new();
         trigger_on_signals(trigger);
         let flush = Duration::from_secs_f64(args.flush_s);
@@ -115,7 +126,7 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
                     Some((run, id)) => Some(Presence::claim(&session, run, ComponentKind::Recorder, id)?),
                     None => None,
                 };
-                let sub = segdoom_eplog::recorder::Recorder::subscribe(&session, &key)?;
+                let sub = segdoom_eplog::recorder::Recorder::subscribe_all(&session, &key_exprs, queue_bytes)?;
                 let presence = claim.map(segdoom_common::presence::Claim::go_live).transpose()?;
                 Ok(sub.record(writer, &shutdown, flush, max, presence.as_ref())?)
             };
@@ -131,11 +142,20 @@ pub fn recorder(args: RecorderArgs) -> anyhow::Result<()> {
         messages = report.written.messages,
         images = report.written.image_messages,
         skipped = report.skipped,
+        dropped_queue_full = report.dropped_queue_full,
         messages_per_second = format!("{:.0}", report.messages_per_second()),
         megabytes_per_second = format!("{:.1}", report.megabytes_per_second()),
         files = ?report.written.files,
         "recording stopped"
     );
+    if let Some(why) = &report.failure {
+        let file = report.ended_file.as_ref().map_or_else(|| "the file".into(), |f| f.display().to_string());
+        bail!(
+            "the recording stopped early: {why}. {file} reads up to its last complete chunk; {} messages that came \
+             after were not recorded",
+            report.dropped_write_failed
+        );
+    }
     Ok(())
 }
 

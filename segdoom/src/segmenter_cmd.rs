@@ -14,7 +14,9 @@ use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
 use segdoom_segmenter::data::Dataset;
 use segdoom_segmenter::eval::{IouRow, confusion, table};
 use segdoom_segmenter::model::{Backbone, ModelSpec, Segmenter};
-use segdoom_segmenter::serve::{ServeConfig, serve};
+use segdoom_segmenter::serve::{
+    DEFAULT_QUEUE_MIB, DEFAULT_REQUEST_TIMEOUT, Limits, MAX_REQUEST_BYTES, ServeConfig, serve_with,
+};
 use segdoom_segmenter::train::{TrainOptions, train};
 
 /// `segdoom segmenter` jobs.
@@ -313,6 +315,18 @@ pub struct ServeArgs {
     /// [default: the config's, or 5].
     #[arg(long)]
     max_wait_ms: Option<f64>,
+    /// MiB of requests waiting to be decoded at most (their encoded bytes):
+    /// a request that does not fit is answered at once with "segmenter
+    /// overloaded: queue full" and counted (rejected_queue_full) [default:
+    /// 256].
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    queue_mib: Option<u32>,
+    /// Milliseconds a request may wait for its batch: one older than this is
+    /// answered with "segmenter overloaded: deadline passed" instead of being
+    /// computed (rejected_expired). Keep it below the actors'
+    /// segment_timeout_s (5 s by default) [default: 4000].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=600_000))]
+    request_timeout_ms: Option<u64>,
     /// Seconds between stats (logged, and published on segdoom/<run>/stats/<id>).
     #[arg(long, default_value_t = 10.0)]
     stats_interval_s: f64,
@@ -340,12 +354,28 @@ fn serve_cmd(a: ServeArgs) -> anyhow::Result<()> {
         stats_interval_s: a.stats_interval_s,
         max_requests: a.max_requests,
     };
+    let limits = Limits {
+        queue_bytes: (a.queue_mib.or(section.queue_mib).unwrap_or(DEFAULT_QUEUE_MIB) as usize) << 20,
+        request_timeout: a
+            .request_timeout_ms
+            .or(section.request_timeout_ms)
+            .map_or(DEFAULT_REQUEST_TIMEOUT, Duration::from_millis),
+    };
+    if limits.request_timeout <= config.max_wait {
+        tracing::warn!(
+            request_timeout_ms = limits.request_timeout.as_millis() as u64,
+            max_wait_ms,
+            "requests time out before a batch stops waiting for more: most will be answered \"deadline passed\""
+        );
+    }
     let (runtime, shutdown) = signals()?;
     let _guard = runtime.enter();
-    let session = runtime
-        .block_on(a.run.bus(&loaded.config).open_patiently(crate::roles_cmd::BUS_PATIENCE))
-        .context("the bus")?;
-    let report = serve(&session, &model, &config, &shutdown);
+    let mut bus = a.run.bus(&loaded.config).as_role(segdoom_common::tls::Role::Segmenter);
+    // zenoh drops what is larger than any request worth decoding before it
+    // fills memory (its default takes up to 1 GiB).
+    bus.max_message_bytes = Some(MAX_REQUEST_BYTES);
+    let session = runtime.block_on(bus.open_patiently(crate::roles_cmd::BUS_PATIENCE)).context("the bus")?;
+    let report = serve_with(&session, &model, &config, &limits, &shutdown);
     let _ = runtime.block_on(async { session.close().await });
     let report = report?;
     if a.json {
@@ -355,6 +385,8 @@ fn serve_cmd(a: ServeArgs) -> anyhow::Result<()> {
             requests = report.requests,
             frames = report.frames,
             errors = report.errors,
+            rejected_queue_full = report.rejected_queue_full,
+            expired = report.expired,
             mean_batch = format!("{:.1}", report.mean_batch),
             p50_ms = format!("{:.1}", report.latency_ms.p50),
             p99_ms = format!("{:.1}", report.latency_ms.p99),

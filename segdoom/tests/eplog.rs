@@ -1,9 +1,11 @@
 //! Episode logs end to end: a real Map 1 deathmatch captured by a real actor,
 //! recorded by `segdoom recorder` over loopback zenoh, then read back by the
 //! Python `mcap` package (with the schemas in the file), and used by every
-//! `segdoom replay` job.
+//! `segdoom replay` job. And the recorder's faults: `kill -9` loses at most
+//! the last second, a full disk (a small tmpfs) ends the file at its last
+//! complete chunk, counted, with the publishers unaffected.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -313,4 +315,201 @@ fn eval_scores_and_records_episodes() {
     let out = bin().args(["eval", "--config", config.to_str().unwrap()]).output().unwrap();
     assert!(!out.status.success());
     assert!(text(&out).contains("--checkpoint RUN_DIR") && text(&out).contains("--random"), "{}", text(&out));
+}
+
+/// A message of the fault tests: its sequence number first, then `len - 8`
+/// bytes of noise (zstd cannot shrink it, so files fill as planned).
+fn numbered(seq: u64, len: usize) -> Vec<u8> {
+    let mut x = seq.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut out = seq.to_le_bytes().to_vec();
+    out.extend((8..len).map(|_| {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        x as u8
+    }));
+    out
+}
+
+fn seq_of(data: &[u8]) -> u64 {
+    u64::from_le_bytes(data[..8].try_into().unwrap())
+}
+
+/// A `segdoom recorder` of `run` into `out` on a fresh loopback endpoint,
+/// live, and a session of our own connected to it.
+fn recorder_on(run: &str, out: &Path, log: &Path, extra: &[&str]) -> (std::process::Child, zenoh::Session, String) {
+    let ep = free_endpoint();
+    let file = std::fs::File::create(log).unwrap();
+    let child = bin()
+        .args(["recorder", "--run", run, "--out", out.to_str().unwrap(), "--listen", &ep, "--no-multicast-scouting"])
+        .args(extra)
+        .stdout(Stdio::from(file.try_clone().unwrap()))
+        .stderr(Stdio::from(file))
+        .spawn()
+        .unwrap();
+    wait_for_role(&ep, run, "recorder");
+    let config = segdoom_common::bus::BusArgs::loopback(vec![], vec![ep.clone()]).zenoh_config().unwrap();
+    let session = zenoh::open(config).wait().unwrap();
+    (child, session, ep)
+}
+
+/// A publisher on `key`, once the recorder's subscription reached it when
+/// `subscribed`.
+fn publisher<'a>(session: &'a zenoh::Session, key: &str, subscribed: bool) -> zenoh::pubsub::Publisher<'a> {
+    let p = session
+        .declare_publisher(key.to_string())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while subscribed && !p.matching_status().wait().unwrap().matching() {
+        assert!(Instant::now() < deadline, "the recorder never subscribed to {key}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    p
+}
+
+fn only_file(dir: &Path) -> PathBuf {
+    let files: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    files[0].clone()
+}
+
+/// `kill -9` loses at most the last second (`--flush-s 1`, the default):
+/// the file reads to its last complete chunk, which holds everything
+/// published until about a second before the kill. Rollout chunks are not
+/// recorded unless asked.
+#[test]
+fn a_killed_recorder_loses_at_most_the_last_second() {
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path().join("logs");
+    let (mut child, session, _ep) = recorder_on("killed", &logs, &dir.path().join("rec.log"), &[]);
+    let episodes = publisher(&session, "segdoom/killed/episode/a", true);
+    let rollouts = publisher(&session, "segdoom/killed/rollout/a", false);
+    let started = Instant::now();
+    let mut sent: Vec<(u64, Instant)> = Vec::new();
+    for seq in 0..40u64 {
+        episodes.put(numbered(seq, 4096)).wait().unwrap();
+        rollouts.put(numbered(seq, 4096)).wait().unwrap();
+        sent.push((seq, Instant::now()));
+        std::thread::sleep(Duration::from_millis(75));
+    }
+    Command::new("kill").args(["-KILL", &child.id().to_string()]).status().unwrap();
+    let killed = Instant::now();
+    child.wait().unwrap();
+    eprintln!("published for {:.1} s, then kill -9", (killed - started).as_secs_f64());
+    let log = LogFile::open(&only_file(&logs)).unwrap();
+    assert!(log.truncated.is_some(), "a killed recorder leaves no summary");
+    assert!(!log.messages.iter().any(|m| m.topic.contains("/rollout/")), "rollouts recorded by default");
+    let got: Vec<u64> =
+        log.messages.iter().filter(|m| m.topic == "segdoom/killed/episode/a").map(|m| seq_of(&m.data)).collect();
+    assert_eq!(got, (0..got.len() as u64).collect::<Vec<_>>(), "a prefix, in order");
+    // Everything published up to 1.5 s before the kill (a second of flush
+    // interval, and slack for a loaded machine) is in the file.
+    let due = sent.iter().filter(|(_, t)| killed - *t > Duration::from_millis(1500)).count();
+    eprintln!("{} of {} messages in the file, {due} due", got.len(), sent.len());
+    assert!(got.len() >= due, "{} messages read, {due} were published more than 1.5 s before the kill", got.len());
+    drop(episodes);
+    drop(rollouts);
+    let _ = session.close().wait();
+}
+
+/// Unmounts on drop.
+struct Mounted(PathBuf);
+
+impl Drop for Mounted {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// A full disk (a 2 MiB tmpfs) ends the file at its last complete chunk:
+/// it reads to there, the failure is counted in the recorder's stats, the
+/// recorder stays up until stopped and then exits with a clear error, never
+/// a panic, and publishing never slowed.
+#[test]
+fn a_full_disk_ends_the_file_at_its_last_complete_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    let disk = dir.path().join("disk");
+    std::fs::create_dir(&disk).unwrap();
+    let mount = Command::new("mount").args(["-t", "tmpfs", "-o", "size=2m", "tmpfs"]).arg(&disk).output().unwrap();
+    if !mount.status.success() {
+        eprintln!("SKIPPED: cannot mount a tmpfs (needs root): {}", text(&mount));
+        return;
+    }
+    let _mounted = Mounted(disk.clone());
+    let log_path = dir.path().join("rec.log");
+    let (child, session, _ep) = recorder_on("full", &disk, &log_path, &["--flush-s", "0.2"]);
+    let stats: Arc<Mutex<Vec<BTreeMap<String, f64>>>> = Arc::default();
+    let seen = stats.clone();
+    let _sub = session
+        .declare_subscriber("segdoom/full/stats/recorder")
+        .callback(move |s| {
+            let m: segdoom_proto::v1::ComponentStats = segdoom_proto::decode(&s.payload().to_bytes()).unwrap();
+            seen.lock().unwrap().push(m.values.into_iter().collect());
+        })
+        .wait()
+        .unwrap();
+    let episodes = publisher(&session, "segdoom/full/episode/a", true);
+    // 4 MB in 48 KB messages, 5 every 150 ms: chunks of ~240 KB complete
+    // (flushed every 0.2 s) before the 2 MiB run out.
+    let started = Instant::now();
+    let mut slowest = Duration::ZERO;
+    for seq in 0..85u64 {
+        let t = Instant::now();
+        episodes.put(numbered(seq, 48 << 10)).wait().unwrap();
+        slowest = slowest.max(t.elapsed());
+        if seq % 5 == 4 {
+            std::thread::sleep(Duration::from_millis(150));
+        }
+    }
+    eprintln!("published 85 messages in {:.1} s, slowest put {slowest:?}", started.elapsed().as_secs_f64());
+    assert!(slowest < Duration::from_millis(500), "a put waited {slowest:?} for the full disk");
+    // The recorder stays live and says what happened in its stats.
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let last = loop {
+        let last = stats.lock().unwrap().last().cloned().unwrap_or_default();
+        if last.get("write_errors").copied().unwrap_or(0.0) >= 1.0
+            && last.get("dropped_write_failed").copied().unwrap_or(0.0) > 0.0
+        {
+            break last;
+        }
+        assert!(Instant::now() < deadline, "no stats with the failure: {last:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    eprintln!("recorder stats: {last:?}");
+    assert_eq!(last["write_errors"], 1.0);
+    let out = {
+        Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+        let mut child = child;
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while child.try_wait().unwrap().is_none() {
+            assert!(Instant::now() < deadline, "the recorder did not stop on SIGTERM");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        child.wait().unwrap()
+    };
+    let said = std::fs::read_to_string(&log_path).unwrap();
+    assert!(!said.contains("panicked"), "{said}");
+    assert!(!out.success(), "a recording cut short exits with an error: {said}");
+    assert!(said.contains("the recording stopped early") && said.contains("last complete chunk"), "{said}");
+    assert!(said.contains("No space left on device"), "{said}");
+    let file = only_file(&disk);
+    let log = LogFile::open(&file).unwrap();
+    assert!(log.truncated.is_some(), "the file has no summary");
+    // (The recorder records its own stats too.)
+    let ours: Vec<_> = log.messages.iter().filter(|m| m.topic == "segdoom/full/episode/a").collect();
+    let got: Vec<u64> = ours.iter().map(|m| seq_of(&m.data)).collect();
+    eprintln!(
+        "{} bytes, {} of 85 messages read back: {:?}",
+        std::fs::metadata(&file).unwrap().len(),
+        got.len(),
+        log.truncated
+    );
+    assert!(got.len() >= 10 && got.len() < 85, "{} messages", got.len());
+    assert_eq!(got, (0..got.len() as u64).collect::<Vec<_>>(), "a prefix, in order");
+    assert!(ours.iter().all(|m| m.data == numbered(seq_of(&m.data), 48 << 10)), "intact");
+    drop(_sub);
+    drop(episodes);
+    let _ = session.close().wait();
 }

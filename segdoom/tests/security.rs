@@ -130,10 +130,16 @@ fn certs(dir: &Path) {
 /// Whether `put` by `from` on `key` reaches a subscriber of `to`, trying
 /// for `patience` (puts repeat: subscriptions take a moment to propagate).
 fn reaches(from: &zenoh::Session, to: &zenoh::Session, key: &str, patience: Duration) -> bool {
+    reaches_via(from, to, key, key, patience)
+}
+
+/// Whether a put by `from` on `put_key` (a wildcard, say) reaches a
+/// subscriber of `to` on `key`.
+fn reaches_via(from: &zenoh::Session, to: &zenoh::Session, put_key: &str, key: &str, patience: Duration) -> bool {
     let sub = to.declare_subscriber(key).wait().unwrap();
     let deadline = Instant::now() + patience;
     while Instant::now() < deadline {
-        from.put(key, "x").wait().unwrap();
+        from.put(put_key, "x").wait().unwrap();
         if sub.recv_timeout(Duration::from_millis(200)).unwrap().is_some() {
             return true;
         }
@@ -211,6 +217,8 @@ fn tls_takes_only_certified_roles_and_enforces_who_puts_what() {
     assert!(reaches(&learner, &actor, "segdoom/t/weights", long), "the learner's weights did not arrive");
     assert!(!reaches(&actor, &observer, "segdoom/t/weights", short), "an actor's put on weights got through");
     assert!(!reaches(&observer, &actor, "segdoom/t/weights", short), "an observer's put on weights got through");
+    // Nor by a wildcard that includes the key.
+    assert!(!reaches_via(&actor, &observer, "segdoom/t/**", "segdoom/t/weights", short), "a wildcard put got through");
     // weights/latest: only the learner's queryable answers.
     assert!(
         answers(&learner, &observer, "segdoom/t/weights/latest", long),

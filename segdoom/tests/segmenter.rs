@@ -130,6 +130,8 @@ fn spawn_service(model: &Path, endpoint: &str, run: &str) -> Child {
         .args(["segmenter", "serve", "--model", model.to_str().unwrap(), "--backbone", "mobilenet_v3_large"])
         .args(["--run", run, "--max-batch", "32", "--max-wait-ms", "30", "--device", "cpu", "--json"])
         .args(["--stats-interval-s", "1", "--listen", endpoint, "--no-multicast-scouting"])
+        // The actors wait 20 s for a mask (a CPU is slow): requests may too.
+        .args(["--request-timeout-ms", "15000"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()

@@ -22,13 +22,26 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{bin, free_endpoint};
+use common::free_endpoint;
 use prost::Message;
 use segdoom_common::bus::BusArgs;
 use segdoom_proto::v1::{EnvSteps, RolloutChunk, Step};
 use zenoh::Wait;
 
 const RUN: &str = "soak";
+
+/// The binary under test: `SEGDOOM_BIN` (a copy, so a rebuild during a
+/// 20-minute soak does not change what is restarted), else the built one.
+fn bin() -> std::process::Command {
+    match std::env::var_os("SEGDOOM_BIN") {
+        Some(path) => {
+            let mut c = std::process::Command::new(path);
+            c.env_clear();
+            c
+        }
+        None => common::bin(),
+    }
+}
 
 /// One role's process, restarted as the soak says.
 struct Proc {
@@ -121,7 +134,8 @@ impl Rng {
 struct Tally {
     injected: BTreeMap<&'static str, u32>,
     survived: BTreeMap<&'static str, u32>,
-    /// Counters of learner processes that were killed, summed.
+    /// Refusal and drop counters of every learner process, summed; the
+    /// last one's steps.
     counters: BTreeMap<String, f64>,
     recovery_s: BTreeMap<&'static str, f64>,
 }
@@ -231,7 +245,7 @@ fn soak() {
             }
             1 => {
                 for (k, v) in learner(&before) {
-                    if k.starts_with("rejected_") || k.starts_with("dropped_") || k == "steps" {
+                    if k.starts_with("rejected_") || k.starts_with("dropped_") {
                         *tally.counters.entry(k).or_default() += v;
                     }
                 }
@@ -256,8 +270,12 @@ fn soak() {
             4 => {
                 // 50 MB each, 20 of them: 1 GB at the learner's rollout key.
                 let blob = vec![0x5au8; 50_000_000];
+                // Block, not zenoh's default Drop: every one must arrive.
                 for _ in 0..20 {
-                    let _ = session.put(key("rollout/actor-0"), blob.clone()).wait();
+                    let _ = session
+                        .put(key("rollout/actor-0"), blob.clone())
+                        .congestion_control(zenoh::qos::CongestionControl::Block)
+                        .wait();
                 }
                 "flood 20 x 50 MB"
             }
@@ -293,6 +311,7 @@ fn soak() {
         p.sample();
     }
     for (k, v) in learner(&last) {
+        // Counters start at 0 with every learner process; steps resume.
         if k.starts_with("rejected_") || k.starts_with("dropped_") || k == "steps" {
             *tally.counters.entry(k).or_default() += v;
         }
