@@ -252,7 +252,9 @@ fn report_of(stats: &ComponentStats, run_dir: &Path) -> TrainReport {
 /// Checks `--resume` against what `run_dir` holds, creates it, and writes
 /// the portable run config into it as `config.toml`; returns that text.
 pub fn prepare_run_dir(loaded: &Loaded, run_dir: &Path, resume: bool) -> Result<String> {
-    let has_checkpoint = segdoom_learner::checkpoint::dir(run_dir).join("state.json").is_file();
+    // Any complete one: a crash between save's two renames leaves none in
+    // checkpoint/, but a complete one beside it that load takes.
+    let has_checkpoint = segdoom_learner::checkpoint::latest(run_dir).is_ok();
     match (resume, has_checkpoint) {
         (false, true) => {
             return Err(Error::Run(format!(
