@@ -2,6 +2,8 @@
 //! environments (no-grad, eval-mode batch norm), or uniformly at random.
 //! Weights from the bus replace the network only after every check passes.
 
+use std::time::{Duration, Instant};
+
 use segdoom_policy::obs::preprocess;
 use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
 use segdoom_proto::v1::PolicyWeights;
@@ -85,6 +87,18 @@ pub enum Rejected {
 /// weights. An actor still on its seeded network (version 0) takes any.
 pub const MAX_VERSION_JUMP: u64 = 10_000;
 
+/// How long no weights within the jump bounds ([`MAX_VERSION_JUMP`], one
+/// epoch) may arrive before weights beyond them are taken. While the
+/// learner the actor follows lives, its weights keep arriving (every
+/// update, and as the answer to `weights/latest`), so a rogue's jump is
+/// never taken; an actor cut off across two learner restarts, or past
+/// [`MAX_VERSION_JUMP`] updates, hears only the far-ahead learner, and
+/// follows it after this long instead of being locked out for good. (A
+/// rogue can take actors over only while the real learner is silent this
+/// long: without TLS the bus is trusted against impersonation, see the
+/// README's trust model.)
+pub const LINEAGE_SILENCE: Duration = Duration::from_secs(60);
+
 /// The acting policy and its version.
 pub enum Acting {
     /// The network.
@@ -102,6 +116,9 @@ pub enum Acting {
         seed: u64,
         /// The generators, by env index.
         rngs: Vec<SplitMix64>,
+        /// When weights within the jump bounds last arrived (taken or
+        /// not): see [`LINEAGE_SILENCE`].
+        heard: Instant,
     },
     /// Random actions.
     Random {
@@ -121,7 +138,15 @@ impl Acting {
             PolicyKind::Network => {
                 let device = segdoom_policy::parse_device(device).map_err(policy_err)?;
                 let policy = Policy::new(spec.clone(), device, seed).map_err(policy_err)?;
-                Self::Network { policy: Box::new(policy), version: 0, epoch: 0, deterministic, seed, rngs: Vec::new() }
+                Self::Network {
+                    policy: Box::new(policy),
+                    version: 0,
+                    epoch: 0,
+                    deterministic,
+                    seed,
+                    rngs: Vec::new(),
+                    heard: Instant::now(),
+                }
             }
         })
     }
@@ -223,7 +248,12 @@ impl Acting {
     /// network; on any failure the acting network is left untouched.
     /// Returns the new version.
     pub fn apply(&mut self, run: &str, message: &[u8]) -> Result<u64, Rejected> {
-        let Self::Network { policy, version, epoch, .. } = self else {
+        self.apply_at(run, message, Instant::now())
+    }
+
+    /// [`Self::apply`] at `now` (tests move the clock).
+    fn apply_at(&mut self, run: &str, message: &[u8], now: Instant) -> Result<u64, Rejected> {
+        let Self::Network { policy, version, epoch, heard, .. } = self else {
             return Ok(0);
         };
         let w: PolicyWeights = segdoom_proto::decode(message).map_err(|e| Rejected::Decode(e.to_string()))?;
@@ -233,15 +263,22 @@ impl Acting {
         // A restarted learner (its epoch one more) may count versions from
         // an older checkpoint: any version of the next epoch is newer.
         let fresh = *version == 0 && *epoch == 0;
+        // The followed learner (or its successor) is heard, newer or not.
+        let within =
+            (w.epoch == *epoch && w.version <= version.saturating_add(MAX_VERSION_JUMP)) || w.epoch == *epoch + 1;
+        if fresh || within {
+            *heard = now;
+        }
         // Version 0 is the seeded network's; a learner publishes from 1.
         if w.version == 0 || w.epoch < *epoch || (w.epoch == *epoch && w.version <= *version) {
             return Err(Rejected::Old { got: w.version, current: *version });
         }
-        if !fresh && w.epoch > *epoch + 1 {
-            return Err(Rejected::EpochJump { got: w.epoch, current: *epoch });
-        }
-        if !fresh && w.epoch == *epoch && w.version - *version > MAX_VERSION_JUMP {
-            return Err(Rejected::Jump { got: w.version, current: *version });
+        if !fresh && !within && now.saturating_duration_since(*heard) < LINEAGE_SILENCE {
+            return Err(if w.epoch > *epoch {
+                Rejected::EpochJump { got: w.epoch, current: *epoch }
+            } else {
+                Rejected::Jump { got: w.version, current: *version }
+            });
         }
         let wire = w.spec.ok_or_else(|| Rejected::Spec("missing".into()))?;
         let spec = NetworkSpec::from_wire(&wire).map_err(|e| Rejected::Spec(e.to_string()))?;
@@ -257,6 +294,7 @@ impl Acting {
         **policy = fresh;
         *version = w.version;
         *epoch = w.epoch;
+        *heard = now;
         Ok(w.version)
     }
 }
@@ -337,6 +375,21 @@ mod tests {
         assert!(matches!(acting.apply("r", &restarted(50, 1)), Err(Rejected::Old { .. })), "the dead learner's");
         assert!(matches!(acting.apply("r", &restarted(3, 4)), Err(Rejected::EpochJump { got: 4, current: 2 })));
         assert_eq!(acting.apply("r", &restarted(3, 2)), Ok(3));
+
+        // Jumps are taken only once the followed learner has been silent for
+        // LINEAGE_SILENCE: its weights, even ones not newer, count as heard.
+        let t0 = Instant::now();
+        let later = |s: u64| t0 + Duration::from_secs(s);
+        assert!(matches!(acting.apply_at("r", &restarted(3, 2), later(20)), Err(Rejected::Old { .. })));
+        let rogue = restarted(u64::MAX, 2);
+        assert!(matches!(acting.apply_at("r", &rogue, later(75)), Err(Rejected::Jump { .. })), "heard at 20 s");
+        assert!(matches!(acting.apply_at("r", &restarted(9, 4), later(79)), Err(Rejected::EpochJump { .. })));
+        assert_eq!(acting.apply_at("r", &restarted(9, 4), later(81)), Ok(9), "silent since 20 s: follow epoch 4");
+        assert_eq!(acting.at(), (4, 9));
+        assert!(matches!(acting.apply_at("r", &restarted(10, 3), later(82)), Err(Rejected::Old { .. })));
+        let far = trained.to_weights_message("r", 10 + MAX_VERSION_JUMP, 4).unwrap();
+        assert!(matches!(acting.apply_at("r", &far, later(90)), Err(Rejected::Jump { .. })));
+        assert_eq!(acting.apply_at("r", &far, later(142)), Ok(10 + MAX_VERSION_JUMP), "silent since 81 s");
     }
 
     #[test]

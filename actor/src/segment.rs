@@ -117,7 +117,7 @@ impl SegmentClient {
             }
             if overloaded && Instant::now() < budget {
                 attempt -= 1;
-                std::thread::sleep(Duration::from_millis(50 + u64::from(self.next_id.load(Ordering::Relaxed) % 200)));
+                std::thread::sleep(Duration::from_millis(50 + self.next_id.load(Ordering::Relaxed) % 200));
                 continue;
             }
             tracing::warn!(

@@ -742,7 +742,7 @@ fn query_latest(
         }
         found.push((at, bytes));
     }
-    found.sort_by(|a, b| b.0.cmp(&a.0));
+    found.sort_by_key(|f| std::cmp::Reverse(f.0));
     Ok(found.into_iter().map(|(_, b)| b).collect())
 }
 

@@ -69,6 +69,13 @@ impl RunStatus {
                     v("frames_per_second"),
                     v("queue_depth")
                 ),
+                "recorder" => format!(
+                    "messages {}  messages/s {}  files {}  write errors {}",
+                    v("messages"),
+                    v("messages_per_second"),
+                    v("files"),
+                    v("write_errors")
+                ),
                 _ => format!("messages {}  messages/s {}", v("messages"), v("messages_per_second")),
             };
             let _ = writeln!(out, "  {:<9} {:<24} {detail}{}", r.kind, r.id, refusals(&r.stats));

@@ -164,10 +164,21 @@ pub fn check_chunk(
     limits: &Limits,
     scratch: &mut Vec<u8>,
 ) -> Result<RolloutChunk, Rejection> {
+    check_chunk_bytes(segdoom_proto::Bytes::copy_from_slice(bytes), actor, limits, scratch)
+}
+
+/// [`check_chunk`] on a payload the chunk may keep: its frames' data are
+/// slices of `bytes`, not copies (what the learner's queue hands over).
+pub fn check_chunk_bytes(
+    bytes: segdoom_proto::Bytes,
+    actor: &str,
+    limits: &Limits,
+    scratch: &mut Vec<u8>,
+) -> Result<RolloutChunk, Rejection> {
     if bytes.len() > limits.max_bytes {
         return reject(Reason::TooLarge, format!("{} bytes, the run takes at most {}", bytes.len(), limits.max_bytes));
     }
-    let mut chunk = match segdoom_proto::decode::<RolloutChunk>(bytes) {
+    let mut chunk = match segdoom_proto::decode_shared::<RolloutChunk>(bytes) {
         Ok(c) => c,
         Err(e) => return reject(Reason::Malformed, e.to_string()),
     };

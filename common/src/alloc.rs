@@ -51,6 +51,30 @@ pub fn keep_large_allocations() -> Option<usize> {
     }
 }
 
+/// Payloads at least this large that a role refuses are followed by
+/// [`trim`]: kept freed memory is the point of [`keep_large_allocations`]
+/// for what a role does every step, not for a flood's garbage.
+pub const TRIM_AFTER_REFUSED: usize = 8 << 20;
+
+/// Hands the freed memory of every arena back to the kernel (glibc's
+/// `malloc_trim`; nothing elsewhere). With [`keep_large_allocations`], a
+/// refused 50 MB message would otherwise stay with the process, once per
+/// thread arena that touched it: measured under the flood test, the
+/// learner's resident memory rose by ~200 MiB for 50 MB messages where the
+/// messages in flight account for ~100.
+pub fn trim() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn malloc_trim(pad: usize) -> std::ffi::c_int;
+        }
+        // SAFETY: malloc_trim only releases free memory, under the arena locks.
+        unsafe {
+            malloc_trim(0);
+        }
+    }
+}
+
 #[cfg(all(test, target_os = "linux", target_env = "gnu"))]
 mod tests {
     use super::*;

@@ -182,9 +182,8 @@ mod tests {
         let id = ComponentId::new("learner").unwrap();
         let (a2, run2, id2) = (a.clone(), run.clone(), id.clone());
         let first = tokio::task::spawn_blocking(move || {
-            Presence::declare(&a2, &run2, ComponentKind::Learner, &id2).map(|p| {
+            Presence::declare(&a2, &run2, ComponentKind::Learner, &id2).inspect(|p| {
                 p.publish_stats(b"stats".to_vec()).unwrap();
-                p
             })
         })
         .await

@@ -23,11 +23,13 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use prost::Message;
-use segdoom_codec::check::{Limits, Reason, Rejection, check_chunk};
+use prost::bytes::Bytes;
+use segdoom_codec::check::{Limits, Reason, Rejection, check_chunk_bytes};
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::presence::{Latest, Presence};
 use segdoom_common::queue::byte_queue;
@@ -257,12 +259,20 @@ pub fn run(
             .map_err(bus_err)?;
     // Bounded in bytes: a flood costs at most the bound (refused beyond it,
     // counted as rejected_queue_full), and zenoh's threads never block.
-    let (chunk_tx, chunks) = byte_queue::<(String, Vec<u8>)>((config.queue_mib as usize) << 20);
+    let (chunk_tx, chunks) = byte_queue::<(String, Bytes)>((config.queue_mib as usize) << 20);
+    let too_large = Arc::new(AtomicU64::new(0));
+    let (limit, large) = ((config.max_message_mib as usize) << 20, too_large.clone());
     let _rollouts = session
         .declare_subscriber(keys::rollout_all(run).map_err(bus_err)?)
         .callback(move |s| {
-            let bytes = s.payload().to_bytes().into_owned();
-            let n = bytes.len();
+            // Beyond the limit: counted, never copied out of zenoh's buffers.
+            let n = s.payload().len();
+            if n > limit {
+                large.fetch_add(1, Ordering::Relaxed);
+                return;
+            }
+            // One copy, which the chunk's frames then share.
+            let bytes = Bytes::from(s.payload().to_bytes().into_owned());
             chunk_tx.send((s.key_expr().as_str().to_string(), bytes), n);
         })
         .wait()
@@ -325,6 +335,14 @@ pub fn run(
                 .map_err(bus_err)?;
         }
         learner.counts.queue_full = chunks.refused() + episodes.refused();
+        let oversized = too_large.swap(0, Ordering::Relaxed);
+        for _ in 0..oversized {
+            let detail = format!("a message over learner.max_message_mib ({} MiB)", config.max_message_mib);
+            learner.counts.reject(&Rejection { reason: Reason::TooLarge, detail }, "a RolloutChunk");
+        }
+        if oversized > 0 {
+            segdoom_common::alloc::trim();
+        }
         while let Ok(bytes) = episodes.recv_timeout(Duration::ZERO) {
             match check_episode(&bytes, run) {
                 Ok(e) => {
@@ -337,7 +355,11 @@ pub fn run(
         match chunks.recv_timeout(Duration::from_millis(50)) {
             Ok((key, bytes)) => {
                 let live = alive.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
-                progress.dropped_samples += learner.accept(&key, &bytes, progress.version, &live);
+                let (size, refused) = (bytes.len(), learner.counts.refused());
+                progress.dropped_samples += learner.accept(&key, bytes, progress.version, &live);
+                if size >= segdoom_common::alloc::TRIM_AFTER_REFUSED && learner.counts.refused() > refused {
+                    segdoom_common::alloc::trim();
+                }
             }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
@@ -494,6 +516,11 @@ struct Counts {
 }
 
 impl Counts {
+    /// Messages refused so far, for any reason.
+    fn refused(&self) -> u64 {
+        self.rejected.values().sum()
+    }
+
     /// Counts a refused message, logging each reason at most every 10 s: a
     /// hostile bus must not flood the log either.
     fn reject(&mut self, r: &Rejection, what: &str) {
@@ -623,7 +650,7 @@ impl<'a> Learner<'a> {
 
     /// Takes a chunk from `key` in, from a live actor once [`check_chunk`]
     /// passed it; returns the samples it had to drop.
-    fn accept(&mut self, key: &str, bytes: &[u8], version: u64, live: &BTreeSet<String>) -> u64 {
+    fn accept(&mut self, key: &str, bytes: impl Into<Bytes>, version: u64, live: &BTreeSet<String>) -> u64 {
         let Some(actor) = keys::parse(key).and_then(|p| p.component().map(String::from)) else {
             let r = Rejection { reason: Reason::WrongActor, detail: format!("a chunk on key {key:?}") };
             self.counts.reject(&r, "a RolloutChunk");
@@ -636,7 +663,7 @@ impl<'a> Learner<'a> {
             self.counts.reject(&r, "a RolloutChunk");
             return 0;
         }
-        let chunk = match check_chunk(bytes, &actor, &self.limits, &mut self.scratch) {
+        let chunk = match check_chunk_bytes(bytes.into(), &actor, &self.limits, &mut self.scratch) {
             Ok(c) => c,
             Err(r) => {
                 self.counts.reject(&r, &format!("a RolloutChunk from {actor}"));
@@ -847,16 +874,20 @@ mod tests {
         let sync: &'static LearnerConfig = Box::leak(Box::default());
         let mut l = learner(sync, nowhere, &State::default());
         let live: BTreeSet<String> = ["a".to_string(), "b".to_string()].into();
-        assert_eq!(l.accept(KEY, b"\x0f garbage", 3, &live), 0, "malformed: nothing to count, nothing kept");
+        assert_eq!(
+            l.accept(KEY, Bytes::from_static(b"\x0f garbage"), 3, &live),
+            0,
+            "malformed: nothing to count, nothing kept"
+        );
         assert_eq!(l.counts.rejected[&Reason::Malformed], 1);
         // Version 3 acts now: in sync mode only its samples are kept.
-        assert_eq!(l.accept(KEY, &chunk("a", 0, &[3, 3, 2], false), 3, &live), 1);
+        assert_eq!(l.accept(KEY, chunk("a", 0, &[3, 3, 2], false), 3, &live), 1);
         assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 2);
         // Sequence 1 never arrives: the partial rollout goes, never spliced.
-        assert_eq!(l.accept(KEY, &chunk("a", 2, &[3], true), 3, &live), 2);
+        assert_eq!(l.accept(KEY, chunk("a", 2, &[3], true), 3, &live), 2);
         assert_eq!((l.counts.dropped_stale, l.counts.dropped_gap), (1, 2));
         // Sequence 1 again (a replay): only it goes, the stream stays.
-        assert_eq!(l.accept(KEY, &chunk("a", 1, &[3, 3], false), 3, &live), 2);
+        assert_eq!(l.accept(KEY, chunk("a", 1, &[3, 3], false), 3, &live), 2);
         assert_eq!(l.counts.dropped_replayed, 2);
         assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 1);
         assert_eq!(l.streams[&("a".to_string(), 0)].steps.len(), 1);
@@ -865,22 +896,22 @@ mod tests {
         // are refused whole.
         let mut other = segdoom_proto::decode::<RolloutChunk>(&chunk("b", 0, &[3, 3], false)).unwrap();
         other.run_id = "x".into();
-        assert_eq!(l.accept("segdoom/r/rollout/b", &other.encode_to_vec(), 3, &live), 0);
-        assert_eq!(l.accept(KEY, &chunk("b", 0, &[3], false), 3, &live), 0, "b's chunk on a's key");
-        assert_eq!(l.accept("segdoom/r/rollout", &chunk("a", 3, &[3], false), 3, &live), 0, "no actor in the key");
+        assert_eq!(l.accept("segdoom/r/rollout/b", other.encode_to_vec(), 3, &live), 0);
+        assert_eq!(l.accept(KEY, chunk("b", 0, &[3], false), 3, &live), 0, "b's chunk on a's key");
+        assert_eq!(l.accept("segdoom/r/rollout", chunk("a", 3, &[3], false), 3, &live), 0, "no actor in the key");
         assert_eq!(l.counts.rejected[&Reason::OtherRun], 1);
         assert_eq!(l.counts.rejected[&Reason::WrongActor], 2);
-        assert_eq!(l.accept("segdoom/r/rollout/c", &chunk("c", 0, &[3], true), 3, &live), 0, "c is not live");
+        assert_eq!(l.accept("segdoom/r/rollout/c", chunk("c", 0, &[3], true), 3, &live), 0, "c is not live");
         assert_eq!(l.counts.rejected[&Reason::NotLive], 1);
         // Acted with another learner's weights: dropped, the stream untouched.
         let mut dead = segdoom_proto::decode::<RolloutChunk>(&chunk("a", 3, &[3, 3], true)).unwrap();
         dead.epoch = 0;
-        assert_eq!(l.accept(KEY, &dead.encode_to_vec(), 3, &live), 2);
+        assert_eq!(l.accept(KEY, dead.encode_to_vec(), 3, &live), 2);
         assert_eq!(l.counts.dropped_epoch, 2);
         // A poisoned step is refused with its chunk and counted.
         let mut nan = segdoom_proto::decode::<RolloutChunk>(&chunk("a", 3, &[3], false)).unwrap();
         nan.envs[0].steps[0].reward = f32::NAN;
-        assert_eq!(l.accept(KEY, &nan.encode_to_vec(), 3, &live), 0);
+        assert_eq!(l.accept(KEY, nan.encode_to_vec(), 3, &live), 0);
         assert_eq!(l.counts.rejected[&Reason::NonFinite], 1);
         let (rollout, samples, lag) = l.rollout(3).unwrap();
         assert_eq!((rollout.len(), samples, lag), (1, 1, 0.0));
@@ -890,7 +921,7 @@ mod tests {
         let mut l = learner(lagged, nowhere, &State::default());
         let live: BTreeSet<String> = ["a".to_string()].into();
         assert_eq!(
-            l.accept(KEY, &chunk("a", 0, &[5, 4, 3, 6], false), 5, &live),
+            l.accept(KEY, chunk("a", 0, &[5, 4, 3, 6], false), 5, &live),
             2,
             "too old (3) and not yet published (6)"
         );
@@ -908,9 +939,9 @@ mod tests {
         let mut l = learner(config, Path::new("/nonexistent"), &State::default());
         let all: BTreeSet<String> = ["a", "b", "c"].map(String::from).into();
         let on = |actor: &str| format!("segdoom/r/rollout/{actor}");
-        assert_eq!(l.accept(&on("a"), &chunk("a", 0, &[3, 3], true), 3, &all), 0);
-        assert_eq!(l.accept(&on("b"), &chunk("b", 0, &[3], false), 3, &all), 0);
-        assert_eq!(l.accept(&on("c"), &chunk("c", 0, &[3, 3, 3], false), 3, &all), 0);
+        assert_eq!(l.accept(&on("a"), chunk("a", 0, &[3, 3], true), 3, &all), 0);
+        assert_eq!(l.accept(&on("b"), chunk("b", 0, &[3], false), 3, &all), 0);
+        assert_eq!(l.accept(&on("c"), chunk("c", 0, &[3, 3, 3], false), 3, &all), 0);
         assert_eq!(l.sync_ready(&all, false), (false, 0), "b and c are still collecting");
         // c dies: its partial rollout goes, a and b remain.
         let live: BTreeSet<String> = ["a", "b"].map(String::from).into();
@@ -923,13 +954,13 @@ mod tests {
         let (rollout, samples, _) = l.rollout(3).unwrap();
         assert_eq!((rollout.len(), samples), (2, 2), "only a's complete rollout");
         // b's end of the old rollout comes late: stale, and not done for v4.
-        assert_eq!(l.accept(&on("b"), &chunk("b", 1, &[3], true), 4, &live), 1);
+        assert_eq!(l.accept(&on("b"), chunk("b", 1, &[3], true), 4, &live), 1);
         assert!(!l.done.contains("b"));
         // With min_actors 2, one delivered rollout is not enough even late.
         let two: &'static LearnerConfig =
             Box::leak(Box::new(LearnerConfig { min_actors: 2, ..LearnerConfig::default() }));
         let mut l = learner(two, Path::new("/nonexistent"), &State::default());
-        assert_eq!(l.accept(&on("a"), &chunk("a", 0, &[3], true), 3, &live), 0);
+        assert_eq!(l.accept(&on("a"), chunk("a", 0, &[3], true), 3, &live), 0);
         assert_eq!(l.sync_ready(&live, true), (false, 0));
         assert_eq!(rollout_timeout(two, None), Duration::from_secs(600));
         assert_eq!(rollout_timeout(two, Some(Duration::from_secs(30))), Duration::from_secs(120));
@@ -983,7 +1014,7 @@ mod tests {
         let train = |l: &mut Learner<'_>, adam: &mut Adam, p: &mut Progress, rollouts: std::ops::Range<u64>| {
             for k in rollouts {
                 let live = ["a".to_string()].into();
-                assert_eq!(l.accept(KEY, &recorded(k, config.ppo.n_steps, l.epoch), p.version, &live), 0);
+                assert_eq!(l.accept(KEY, recorded(k, config.ppo.n_steps, l.epoch), p.version, &live), 0);
                 l.window.push(&EpisodeSummary { total_reward: k as f32, length: 9, ..EpisodeSummary::default() });
                 assert!(l.train(adam, p, dev).unwrap());
             }

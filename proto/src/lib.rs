@@ -91,6 +91,15 @@ pub fn decode<M: prost::Message + Default>(bytes: &[u8]) -> Result<M, DecodeErro
     M::decode(bytes).map_err(|source| DecodeError { message: std::any::type_name::<M>(), source })
 }
 
+/// The shared byte buffer the messages' `bytes` fields hold.
+pub use prost::bytes::Bytes;
+
+/// [`decode`] from a shared buffer: the message's `bytes` fields are slices
+/// of `bytes`, not copies (a rollout's frames are most of its payload).
+pub fn decode_shared<M: prost::Message + Default>(bytes: Bytes) -> Result<M, DecodeError> {
+    M::decode(bytes).map_err(|source| DecodeError { message: std::any::type_name::<M>(), source })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -439,7 +439,7 @@ fn a_full_disk_ends_the_file_at_its_last_complete_chunk() {
     }
     let _mounted = Mounted(disk.clone());
     let log_path = dir.path().join("rec.log");
-    let (child, session, _ep) = recorder_on("full", &disk, &log_path, &["--flush-s", "0.2"]);
+    let (child, session, ep) = recorder_on("full", &disk, &log_path, &["--flush-s", "0.2"]);
     let stats: Arc<Mutex<Vec<BTreeMap<String, f64>>>> = Arc::default();
     let seen = stats.clone();
     let _sub = session
@@ -479,6 +479,11 @@ fn a_full_disk_ends_the_file_at_its_last_complete_chunk() {
     };
     eprintln!("recorder stats: {last:?}");
     assert_eq!(last["write_errors"], 1.0);
+    // And an operator sees it in `segdoom status`.
+    let shown =
+        bin().args(["status", "--run", "full", "--mode", "peer", "--connect", &ep, "--no-multicast-scouting"]).output();
+    let shown = text(&shown.unwrap());
+    assert!(shown.contains("write errors 1") && shown.contains("dropped: write_failed"), "{shown}");
     let out = {
         Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
         let mut child = child;

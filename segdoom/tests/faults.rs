@@ -27,7 +27,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use common::{bin, free_endpoint, text, wait_for_role};
+use common::{bin, free_endpoint, learner_stat, run_status, wait_for_role};
 use prost::Message;
 use segdoom_common::bus::BusArgs;
 use segdoom_policy::{NetworkSpec, Policy};
@@ -46,27 +46,8 @@ impl Drop for Reap {
     }
 }
 
-/// `(kind, id) -> stats` of the run, as `segdoom status --json` prints it.
 fn status(endpoint: &str) -> BTreeMap<(String, String), BTreeMap<String, f64>> {
-    let out = bin()
-        .args(["status", "--run", RUN, "--mode", "peer", "--connect", endpoint, "--no-multicast-scouting", "--json"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "{}", text(&out));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    v["roles"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|r| {
-            let stats = r["stats"].as_object().unwrap().iter().map(|(k, v)| (k.clone(), v.as_f64().unwrap()));
-            ((r["kind"].as_str().unwrap().into(), r["id"].as_str().unwrap().into()), stats.collect())
-        })
-        .collect()
-}
-
-fn learner_stat(s: &BTreeMap<(String, String), BTreeMap<String, f64>>, key: &str) -> f64 {
-    s.iter().find(|((kind, _), _)| kind == "learner").and_then(|(_, v)| v.get(key).copied()).unwrap_or(0.0)
+    run_status(endpoint, RUN)
 }
 
 /// A CartPole chunk from `actor` that `edit` may damage.

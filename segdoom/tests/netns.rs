@@ -5,7 +5,7 @@
 //! scouting is off, and all traffic stays on the namespaces this test made
 //! (needs root and `ip`, as CI has; `SEGDOOM_SKIP_NETNS=1` skips it).
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};

@@ -31,9 +31,12 @@ impl Drop for Reap {
     }
 }
 
+/// `(local address, port)` of sockets.
+type Sockets = Vec<(String, u16)>;
+
 /// `(local address, port)` of every TCP listening socket and every UDP
 /// socket of process `pid`, from its fds and /proc/net.
-fn sockets(pid: u32) -> (Vec<(String, u16)>, Vec<(String, u16)>) {
+fn sockets(pid: u32) -> (Sockets, Sockets) {
     let inodes: std::collections::HashSet<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
         .unwrap()
         .filter_map(|e| std::fs::read_link(e.ok()?.path()).ok())

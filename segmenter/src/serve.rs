@@ -12,8 +12,9 @@
 //! - zenoh's callback only queues the query, undecoded, in a queue bounded
 //!   in bytes ([`Limits::queue_bytes`], the encoded payloads plus
 //!   [`QUERY_OVERHEAD`] each); it never blocks and never decodes. A request
-//!   that does not fit is answered at once with [`QUEUE_FULL`] and counted
-//!   (`rejected_queue_full`).
+//!   that does not fit is counted (`rejected_queue_full`), its payload
+//!   freed, and answered with [`QUEUE_FULL`] by a thread of its own (a reply
+//!   can wait on a slow requester; zenoh's threads must not).
 //! - The worker checks what it takes off the queue on the payload as it lies
 //!   ([`scan_request`]: no frame's data larger than its claimed size allows,
 //!   at most [`MAX_DECODED_BYTES`] of RGB in all), so junk costs no copy,
@@ -77,6 +78,9 @@ pub const DEFAULT_QUEUE_MIB: u32 = 256;
 /// The default request deadline: below the 5 s an actor waits for a reply
 /// by default (`segment_timeout_s`), so it hears why instead of timing out.
 pub const DEFAULT_REQUEST_TIMEOUT: Duration = Duration::from_secs(4);
+/// Refused requests (without their payloads) waiting for their error reply
+/// at most; beyond, a refused query ends without one.
+const REFUSALS_WAITING: usize = 4096;
 /// The error of a request refused for want of queue room.
 pub const QUEUE_FULL: &str = "segmenter overloaded: queue full";
 /// The error of a request that waited past its deadline.
@@ -498,6 +502,16 @@ pub fn serve_with(
     // live once its queryable answers.
     let claim = Presence::claim(session, &config.run, ComponentKind::Segmenter, &config.id).map_err(bus)?;
     let queued = counts.clone();
+    let (refusals, refused) = std::sync::mpsc::sync_channel::<(u64, zenoh::query::Query)>(REFUSALS_WAITING);
+    // Ends once the queryable (the callback holding `refusals`) is gone.
+    std::thread::Builder::new()
+        .name("segment-refusals".into())
+        .spawn(move || {
+            for (id, query) in refused {
+                reply_error(&query, id, QUEUE_FULL);
+            }
+        })
+        .map_err(|e| Error::Data(format!("cannot start the refusal thread: {e}")))?;
     let queryable = session
         .declare_queryable(key.clone())
         .callback(move |query| {
@@ -511,11 +525,16 @@ pub fn serve_with(
                 let answer = item.query.clone();
                 if tx.send(item, bytes) { None } else { Some(answer) }
             };
-            if let Some(query) = refused {
+            if let Some(mut query) = refused {
                 queued.queued.fetch_sub(1, Ordering::SeqCst);
                 let id = query.payload().map_or(0, peek_payload_id);
                 tracing::debug!(request_id = id, bytes, "segment request refused: the queue is full");
-                reply_error(&query, id, QUEUE_FULL);
+                // Answered off zenoh's thread (a reply waits when its
+                // requester reads slowly, as a flooder does), without its
+                // payload; with that queue full too, the query is dropped
+                // and its requester's get ends with no reply.
+                drop(query.payload_mut().map(std::mem::take));
+                let _ = refusals.try_send((id, query));
             }
         })
         .wait()
@@ -587,10 +606,20 @@ pub fn serve_with(
         if batch.iter().any(|p| p.actor_id != batch[0].actor_id) {
             report.multi_actor_batches += 1;
         }
-        let passes = answer(model, batch, max_batch, &mut report, &mut |ms| {
+        let answered = answer(model, batch, max_batch, &mut report, &mut |ms| {
             latencies.push(ms);
             window.push(ms);
-        })?;
+        });
+        let passes = match answered {
+            Ok(passes) => passes,
+            Err(e) => {
+                // The model failed (its batch heard why): the requests still
+                // queued hear that the service stops instead of timing out.
+                drop(queryable);
+                drain_stopping(&rx);
+                return Err(e);
+            }
+        };
         report.busy_seconds = first_arrival.elapsed().as_secs_f64();
         report.batches += passes.len() as u64;
         for n in passes {
@@ -637,6 +666,7 @@ fn expire(query: &zenoh::query::Query, request_id: u64, received: Instant, count
 /// already, or malformed. Its payload is freed here either way.
 fn admit(mut q: Queued, timeout: Duration, counts: &Counts) -> Option<Pending> {
     let payload = q.query.payload_mut().map(std::mem::take).unwrap_or_default();
+    let size = payload.len();
     if q.received.elapsed() > timeout {
         expire(&q.query, peek_payload_id(&payload), q.received, counts);
         return None;
@@ -659,6 +689,9 @@ fn admit(mut q: Queued, timeout: Duration, counts: &Counts) -> Option<Pending> {
             counts.malformed.fetch_add(1, Ordering::SeqCst);
             tracing::warn!(request_id, "bad segment request: {error}");
             reply_error(&q.query, request_id, &error);
+            if size >= segdoom_common::alloc::TRIM_AFTER_REFUSED {
+                segdoom_common::alloc::trim();
+            }
             None
         }
     }
@@ -680,6 +713,34 @@ fn answer(
             by_size.entry((*h, *w)).or_default().push((r, f));
         }
     }
+    let (masks, passes) = match segment(model, &batch, by_size, max_batch) {
+        Ok(done) => done,
+        Err(e) => {
+            for p in &batch {
+                reply_error(&p.query, p.request_id, &format!("the segmentation service failed: {e}"));
+            }
+            return Err(e);
+        }
+    };
+    for (p, m) in batch.iter().zip(masks) {
+        let masks: Vec<EncodedFrame> = m.into_iter().flatten().collect();
+        report.requests += 1;
+        report.frames += masks.len() as u64;
+        reply(&p.query, &SegmentReply { request_id: p.request_id, masks, error: String::new(), model_version: 0 });
+        on_latency(p.received.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(passes)
+}
+
+/// Masks of one formed batch, per request and frame, and the pass sizes.
+type Segmented = (Vec<Vec<Option<EncodedFrame>>>, Vec<usize>);
+
+fn segment(
+    model: &Segmenter,
+    batch: &[Pending],
+    by_size: std::collections::BTreeMap<(u32, u32), Vec<(usize, usize)>>,
+    max_batch: usize,
+) -> Result<Segmented> {
     let mut masks: Vec<Vec<Option<EncodedFrame>>> = batch.iter().map(|p| vec![None; p.frames.len()]).collect();
     let mut passes = Vec::new();
     for ((h, w), slots) in by_size {
@@ -705,14 +766,7 @@ fn answer(
             passes.push(chunk.len());
         }
     }
-    for (p, m) in batch.iter().zip(masks) {
-        let masks: Vec<EncodedFrame> = m.into_iter().flatten().collect();
-        report.requests += 1;
-        report.frames += masks.len() as u64;
-        reply(&p.query, &SegmentReply { request_id: p.request_id, masks, error: String::new(), model_version: 0 });
-        on_latency(p.received.elapsed().as_secs_f64() * 1e3);
-    }
-    Ok(passes)
+    Ok((masks, passes))
 }
 
 fn publish_stats(
