@@ -13,7 +13,8 @@
 //! trust model.) Then actors are killed with SIGKILL, one after another:
 //! `train` starts each again and the run trains on. A learner is killed
 //! with SIGKILL and resumed under live actors, and killed inside its
-//! checkpoint save at its failpoints.
+//! checkpoint save at its failpoints. A learner stopped and resumed on a
+//! recorded chunk stream ends bit for bit where an uninterrupted one does.
 //!
 //! CI runs lean counts; `scripts/faults` sets `SEGDOOM_FAULTS_FULL=1` for
 //! the issue's full ones (10 actor kills, 5 learner restarts, every
@@ -430,4 +431,168 @@ fn a_learner_killed_inside_save_leaves_a_complete_checkpoint() {
     }
     eprintln!("{tried} learner processes killed inside save; every one left a complete checkpoint");
     assert!(tried >= 45 / every, "only {tried} failpoints reached");
+}
+
+/// Rollout `k` of a recorded CartPole stream (one env, `n` steps, the end
+/// of a rollout), acted on by `(epoch, version)`: the same bytes whenever
+/// it is sent, but for those two fields.
+fn recorded_rollout(k: u64, n: u32, (epoch, version): (u64, u64)) -> Vec<u8> {
+    let mut x = k.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut unit = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let steps = (0..n)
+        .map(|t| Step {
+            vector_obs: (0..4).map(|_| unit() * 2.0 - 1.0).collect(),
+            action: u32::from(unit() < 0.5),
+            reward: 1.0,
+            log_prob: -0.69,
+            value: unit() - 0.5,
+            terminated: t == n / 2,
+            episode_start: t == 0 || t == n / 2 + 1,
+            policy_version: version,
+            ..Step::default()
+        })
+        .collect();
+    RolloutChunk {
+        actor_id: "scripted".into(),
+        run_id: "exact".into(),
+        sequence: k,
+        policy_version: version,
+        envs: vec![EnvSteps { env_index: 0, steps, last_value: 0.25, ..EnvSteps::default() }],
+        rollout_end: true,
+        epoch,
+    }
+    .encode_to_vec()
+}
+
+/// A scripted actor: live on the run, it answers every new weights version
+/// `v` with recorded rollout `v - 1` until `learner` exits.
+fn feed_recorded(endpoint: &str, n: u32, learner: &mut Reap) {
+    use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
+    use segdoom_proto::v1::PolicyWeights;
+    let config = BusArgs::loopback(vec![], vec![endpoint.to_string()]).zenoh_config().unwrap();
+    let session = zenoh::open(config).wait().unwrap();
+    let (run, id) = (RunId::new("exact".to_string()).unwrap(), ComponentId::new("scripted").unwrap());
+    let _token = session.liveliness().declare_token(keys::alive(&run, ComponentKind::Actor, &id).unwrap()).wait();
+    let weights = session.declare_subscriber(keys::weights(&run).unwrap()).wait().unwrap();
+    let key = keys::rollout(&run, &id).unwrap();
+    let mut answered = std::collections::BTreeSet::new();
+    let started = Instant::now();
+    let mut asked = Instant::now() - Duration::from_secs(10);
+    while learner.0.try_wait().unwrap().is_none() {
+        assert!(started.elapsed() < Duration::from_secs(120), "the learner never finished");
+        let mut offered: Vec<Vec<u8>> = Vec::new();
+        if let Ok(Some(s)) = weights.recv_timeout(Duration::from_millis(100)) {
+            offered.push(s.payload().to_bytes().into_owned());
+        }
+        // Also ask: the first weights may come before the subscription.
+        if asked.elapsed() > Duration::from_secs(1) {
+            asked = Instant::now();
+            if let Ok(replies) = session.get(keys::weights_latest(&run).unwrap()).wait() {
+                while let Ok(Some(r)) = replies.recv_timeout(Duration::from_millis(500)) {
+                    if let Ok(s) = r.result() {
+                        offered.push(s.payload().to_bytes().into_owned());
+                    }
+                }
+            }
+        }
+        for bytes in offered {
+            let w: PolicyWeights = segdoom_proto::decode(&bytes).unwrap();
+            if answered.insert((w.epoch, w.version)) {
+                let chunk = recorded_rollout(w.version - 1, n, (w.epoch, w.version));
+                let put = session.put(key.clone(), chunk);
+                put.congestion_control(zenoh::qos::CongestionControl::Block).wait().unwrap();
+            }
+        }
+    }
+    let _ = session.close().wait();
+}
+
+/// Issue 16, item 5, through real processes: `segdoom learner` fed the same
+/// recorded chunk stream by a scripted actor over a router gives
+/// bit-identical weights for N updates, a stop, `--resume` and N more, and
+/// for 2N updates in one go (an MLP on the CPU; the checkpoint carries the
+/// RNG state and the optimiser).
+#[test]
+fn a_resumed_learner_process_trains_bit_for_bit_as_an_uninterrupted_one() {
+    const N: u64 = 3;
+    const N_STEPS: u32 = 64;
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = free_endpoint();
+    let preset = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/cartpole.toml")).unwrap();
+    // Constant schedules: a linear one depends on total_steps, which the
+    // stopped run has as N updates.
+    let config = [
+        ("envs = 8", "envs = 1"),
+        ("n_steps = 32", "n_steps = 64"),
+        ("batch_size = 256", "batch_size = 32"),
+        ("n_epochs = 20", "n_epochs = 3"),
+        ("linear_lr = true", "linear_lr = false"),
+        ("linear_clip = true", "linear_clip = false"),
+    ]
+    .iter()
+    .fold(preset, |c, (from, to)| {
+        assert!(c.contains(from), "the cartpole preset has no {from:?}");
+        c.replace(from, to)
+    });
+    let config_path = dir.path().join("run.toml");
+    std::fs::write(&config_path, config).unwrap();
+    let _router = Reap(
+        bin()
+            .args(["router", "--listen", &endpoint])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let learn = |run_dir: &Path, updates: u64, resume: bool, log: &str| {
+        let log = std::fs::File::create(dir.path().join(log)).unwrap();
+        let mut c = bin();
+        c.args(["learner", "--config", config_path.to_str().unwrap(), "--run", "exact"])
+            .args([
+                "--run-dir",
+                run_dir.to_str().unwrap(),
+                "--total-steps",
+                &(updates * u64::from(N_STEPS)).to_string(),
+            ])
+            .args(["--mode", "client", "--connect", &endpoint, "--no-multicast-scouting"])
+            .stdout(std::process::Stdio::null())
+            .stderr(log);
+        if resume {
+            c.arg("--resume");
+        }
+        let mut learner = Reap(c.spawn().unwrap());
+        feed_recorded(&endpoint, N_STEPS, &mut learner);
+        let code = learner.0.wait().unwrap();
+        assert!(code.success(), "learner: {code:?}");
+    };
+    let (whole, split) = (dir.path().join("whole"), dir.path().join("split"));
+    learn(&whole, 2 * N, false, "whole.log");
+    learn(&split, N, false, "first.log");
+    learn(&split, 2 * N, true, "second.log");
+    let (a, _, sa) = segdoom_learner::checkpoint::load(&whole, tch::Device::Cpu).unwrap();
+    let (b, _, sb) = segdoom_learner::checkpoint::load(&split, tch::Device::Cpu).unwrap();
+    let log = |f: &str| std::fs::read_to_string(dir.path().join(f)).unwrap_or_default();
+    assert_eq!(
+        (sa.updates, sa.steps, sa.version),
+        (sb.updates, sb.steps, sb.version),
+        "{}\n{}\n{}",
+        log("whole.log"),
+        log("first.log"),
+        log("second.log")
+    );
+    assert_eq!(sa.updates, 2 * N);
+    assert_eq!((sa.epoch, sb.epoch), (1, 2), "the resumed run is a second learner start");
+    let theirs = a.var_store().variables();
+    let mut compared = 0;
+    for (k, v) in b.var_store().variables() {
+        assert!(v.equal(&theirs[&k]), "{k} differs between the resumed and the uninterrupted learner");
+        compared += 1;
+    }
+    eprintln!("{compared} tensors equal bit for bit after {} updates, {} steps", sa.updates, sa.steps);
+    assert!(compared > 0);
 }
