@@ -270,6 +270,13 @@ impl DoomGame {
         Ok(())
     }
 
+    /// Sends a console command to the engine (ViZDoom's `send_game_command`),
+    /// as the thesis sent `addbot`/`removebots`; it takes effect on the next tic.
+    pub fn send_game_command(&mut self, command: &str) -> Result<()> {
+        segdoom_pyhost::with_python(|py| self.game.bind(py).call_method1("send_game_command", (command,)).map(drop))?;
+        Ok(())
+    }
+
     /// The configuration this engine runs.
     pub fn config(&self) -> &GameConfig {
         &self.config

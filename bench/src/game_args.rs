@@ -7,12 +7,13 @@ use segdoom_actor::game::GameConfig;
 /// Which deathmatch to play.
 #[derive(Debug, Clone, clap::Args)]
 pub struct GameArgs {
-    /// WAD to play (the thesis Map 1 is
-    /// ../shared/maps/segdoom/bots_deathmatch_map1.wad).
-    #[arg(long)]
+    /// WAD to play: a thesis map by name (map1, map1-alt-wall,
+    /// map1-alt-all, map2, map3: in SEGDOOM_MAPS, else ../shared/maps/segdoom
+    /// beside the checkout) or a path to a WAD file.
+    #[arg(long, value_name = "NAME|PATH", value_parser = segdoom_common::maps::wad_file_arg)]
     pub wad: Option<PathBuf>,
-    /// Map inside the WAD.
-    #[arg(long, default_value = "MAP01")]
+    /// Map inside the WAD (MAP01 on every thesis map).
+    #[arg(long, default_value = "MAP01", value_name = "LUMP")]
     pub map: String,
     /// ZCajun bots file [default: bots.cfg beside the WAD, if there is one].
     #[arg(long)]

@@ -32,6 +32,10 @@ pub struct TrainBenchArgs {
     /// Rollouts (each followed by its update) per side.
     #[arg(long, default_value_t = 2)]
     rollouts: u32,
+    /// The WAD both sides play, over the preset's: a thesis map by name
+    /// (map1, map1-alt-wall, map1-alt-all, map2, map3) or a path.
+    #[arg(long, value_name = "NAME|PATH", value_parser = segdoom_common::maps::wad_arg)]
+    wad: Option<std::path::PathBuf>,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -118,7 +122,12 @@ fn num_cpus() -> usize {
 
 /// Runs the benchmark.
 pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
-    let mut config = run_config::load(&Source::Preset(args.preset.clone()), None, |_| {})?.config;
+    let mut config = run_config::load(&Source::Preset(args.preset.clone()), None, |c| {
+        if let (Some(w), segdoom_actor::env::EnvConfig::Doom(d)) = (&args.wad, &mut c.actor.env) {
+            d.game.wad = Some(w.clone());
+        }
+    })?
+    .config;
     config.learner.ppo.n_steps = args.n_steps;
     let steps = u64::from(args.n_steps) * u64::from(config.actor.envs) * u64::from(config.train.actors);
     config.learner.ppo.total_steps = steps * u64::from(args.rollouts);

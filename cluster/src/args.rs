@@ -3,7 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
+use segdoom_actor::env::EnvConfig;
 use segdoom_common::bus::BusArgs;
+use segdoom_common::maps;
 
 use crate::Result;
 use crate::config::{self, Loaded, Maps, RunConfig, Source};
@@ -17,7 +19,9 @@ pub struct RunArgs {
     pub config: Option<PathBuf>,
     /// A built-in run config instead of --config: quick (Map 1, SS, 600k
     /// steps, ~35-40 min on 2 cores), cartpole, thesis-rgb, thesis-ss,
-    /// thesis-rgb-ss, thesis-ss4.
+    /// thesis-rgb-ss, thesis-ss4 (the thesis runs on Map 1), and
+    /// thesis-REPR-MAP for those four on each thesis map (map1,
+    /// map1-alt-wall, map1-alt-all, map2, map3; e.g. thesis-ss-map2).
     #[arg(long)]
     pub preset: Option<String>,
     /// The run id: every key is segdoom/<run>/... [default: the config's].
@@ -30,6 +34,43 @@ pub struct RunArgs {
     /// The bus flags (over the run config's `[bus]`).
     #[command(flatten)]
     pub bus: BusArgs,
+}
+
+/// `--wad/--map`: which map a ViZDoom run plays, over its config's.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct WadArgs {
+    /// The WAD to play, over the config's: a thesis map by name (map1,
+    /// map1-alt-wall, map1-alt-all, map2, map3: the maps directory's WADs,
+    /// kept as maps:NAME in the run directory) or a path to a WAD file.
+    #[arg(long, value_name = "NAME|PATH", value_parser = maps::wad_arg)]
+    pub wad: Option<PathBuf>,
+    /// The map inside the WAD [default: the config's; MAP01 on every thesis map].
+    #[arg(long, value_name = "LUMP")]
+    pub map: Option<String>,
+}
+
+impl WadArgs {
+    /// Sets the config's WAD and map; an error when a flag is given and the
+    /// config plays no ViZDoom (cartpole).
+    pub fn apply(&self, c: &mut RunConfig) -> Result<()> {
+        if self.wad.is_none() && self.map.is_none() {
+            return Ok(());
+        }
+        let EnvConfig::Doom(d) = &mut c.actor.env else {
+            return Err(crate::Error::Run(format!(
+                "--wad/--map choose a ViZDoom map, and run {:?} plays no ViZDoom: drop them or choose a ViZDoom \
+                 preset (quick, thesis-ss, ...)",
+                c.run
+            )));
+        };
+        if let Some(w) = &self.wad {
+            d.game.wad = Some(w.clone());
+        }
+        if let Some(m) = &self.map {
+            m.clone_into(&mut d.game.map);
+        }
+        Ok(())
+    }
 }
 
 impl RunArgs {

@@ -22,7 +22,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
-/// The presets in `configs/`, built in so `--preset` works anywhere.
+/// The presets in `configs/`, built in so `--preset` works anywhere. The
+/// thesis runs on the other maps, `thesis-REPR-MAP`, are made from these
+/// (see [`preset_names`]).
 pub const PRESETS: [(&str, &str); 6] = [
     ("quick", include_str!("../../configs/quick.toml")),
     ("cartpole", include_str!("../../configs/cartpole.toml")),
@@ -34,6 +36,49 @@ pub const PRESETS: [(&str, &str); 6] = [
 
 /// The preset used without `--config` or `--preset`.
 pub const DEFAULT_PRESET: &str = "quick";
+
+/// The thesis representations as the thesis presets spell them
+/// (`thesis-REPR`, each a Map 1 run).
+pub const THESIS_REPRESENTATIONS: [&str; 4] = ["rgb", "ss", "rgb-ss", "ss4"];
+
+/// `thesis-REPR-MAP`: the Map 1 preset `thesis-REPR` on thesis map `MAP`
+/// (`segdoom_common::maps::THESIS_MAPS`), run id `thesis-REPR-MAP`. Made
+/// from the Map 1 file rather than kept as 20 copies, because the maps
+/// differ only in their WAD: the thesis used one ViZDoom config on every map
+/// (see `THESIS_MAPS`), and trained and evaluated with the same settings.
+fn thesis_map_preset(name: &str) -> Result<Option<String>> {
+    let Some(rest) = name.strip_prefix("thesis-") else { return Ok(None) };
+    let Some((repr, map)) = maps::THESIS_MAPS.iter().find_map(|m| {
+        let repr = rest.strip_suffix(m.name)?.strip_suffix('-')?;
+        THESIS_REPRESENTATIONS.contains(&repr).then_some((repr, m))
+    }) else {
+        return Ok(None);
+    };
+    let base = format!("thesis-{repr}");
+    let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == base) else { return Ok(None) };
+    let broken = |what: &str| Error::Run(format!("preset {base} has no {what}, which {name} is made from"));
+    let mut table: toml::Table = toml::from_str(text).map_err(|e| Error::Run(format!("preset {base}: {e}")))?;
+    table.insert("run".into(), toml::Value::String(name.into()));
+    let game = ["actor", "env", "game"]
+        .iter()
+        .try_fold(&mut table, |t, key| t.get_mut(*key).and_then(toml::Value::as_table_mut))
+        .ok_or_else(|| broken("[actor.env.game]"))?;
+    if !game.contains_key("wad") {
+        return Err(broken("actor.env.game.wad"));
+    }
+    game.insert("wad".into(), toml::Value::String(map.wad().display().to_string()));
+    let body = toml::to_string(&table).map_err(|e| Error::Run(format!("preset {name}: {e}")))?;
+    Ok(Some(format!("# {base} (see configs/{base}.toml) on {}.\n\n{body}", map.about)))
+}
+
+/// Every preset name: the files in `configs/`, then `thesis-REPR-MAP`.
+pub fn preset_names() -> Vec<String> {
+    let mut names: Vec<String> = PRESETS.iter().map(|(n, _)| (*n).to_string()).collect();
+    for repr in THESIS_REPRESENTATIONS {
+        names.extend(maps::THESIS_MAPS.iter().map(|m| format!("thesis-{repr}-{}", m.name)));
+    }
+    names
+}
 
 /// What only `segdoom train`, the single-machine launcher, reads.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -197,11 +242,20 @@ impl Source {
             }
             Self::Defaults => Ok((String::new(), PathBuf::from("defaults"), None)),
             Self::Preset(name) => {
-                let Some((_, text)) = PRESETS.iter().find(|(n, _)| n == name) else {
-                    let names: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
-                    return Err(Error::Run(format!("no preset {name:?}: the presets are {}", names.join(", "))));
+                let text = match PRESETS.iter().find(|(n, _)| n == name) {
+                    Some((_, text)) => (*text).to_string(),
+                    None => thesis_map_preset(name)?.ok_or_else(|| {
+                        let files: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
+                        Error::Run(format!(
+                            "no preset {name:?}: the presets are {}, and thesis-REPR-MAP with REPR one of {} and \
+                             MAP one of {} (e.g. thesis-ss-map2)",
+                            files.join(", "),
+                            THESIS_REPRESENTATIONS.join(", "),
+                            maps::thesis_map_names()
+                        ))
+                    })?,
                 };
-                Ok(((*text).to_string(), PathBuf::from(format!("preset {name}")), None))
+                Ok((text, PathBuf::from(format!("preset {name}")), None))
             }
         }
     }
@@ -360,6 +414,40 @@ mod tests {
         }
         let err = load(&Source::Preset("nope".into()), None, |_| {}).unwrap_err().to_string();
         assert!(err.contains("quick") && err.contains("cartpole"), "{err}");
+        for typo in ["thesis-ss-map4", "thesis-ss5-map2", "thesis-ss-map2-"] {
+            let err = load(&Source::Preset(typo.into()), None, |_| {}).unwrap_err().to_string();
+            assert!(err.contains("map1-alt-wall") && err.contains("rgb-ss"), "{typo}: {err}");
+        }
+    }
+
+    /// `thesis-REPR-MAP` is `thesis-REPR` on that map, under its own run id:
+    /// every setting but the run and the WAD equal.
+    #[test]
+    fn every_thesis_representation_has_a_preset_on_every_map() {
+        let maps = maps();
+        let names = preset_names();
+        assert_eq!(names.len(), PRESETS.len() + 20);
+        for repr in THESIS_REPRESENTATIONS {
+            let base = load(&Source::Preset(format!("thesis-{repr}")), Some(&maps), |_| {}).unwrap().portable;
+            for m in maps::THESIS_MAPS {
+                let name = format!("thesis-{repr}-{}", m.name);
+                assert!(names.contains(&name), "{name}");
+                let l =
+                    load(&Source::Preset(name.clone()), Some(&maps), |_| {}).unwrap_or_else(|e| panic!("{name}: {e}"));
+                let EnvConfig::Doom(d) = &l.config.actor.env else { panic!("{name}: doom") };
+                assert_eq!(d.game.wad.as_deref(), Some(maps.join(m.file).as_path()), "{name}");
+                assert!(d.game.wad.as_ref().unwrap().is_file(), "{name}");
+                let mut same = l.portable.clone();
+                assert_eq!(same.run, name);
+                assert!(same.has_learner, "{name}: a training preset");
+                same.run.clone_from(&base.run);
+                same.actor.run.clone_from(&base.actor.run);
+                let EnvConfig::Doom(d) = &mut same.actor.env else { unreachable!() };
+                assert_eq!(d.game.wad, Some(m.wad()), "{name}: portable");
+                d.game.wad = Some(maps::THESIS_MAPS[0].wad());
+                assert_eq!(same, base, "{name}");
+            }
+        }
     }
 
     /// Roles that only read the run load it without the maps; the batch

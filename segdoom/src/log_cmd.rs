@@ -207,8 +207,10 @@ enum ReplayJob {
         /// The recording.
         #[arg(required = true)]
         files: Vec<PathBuf>,
-        /// The map's WAD [default: the `map` in the recording's metadata].
-        #[arg(long)]
+        /// The map's WAD: a thesis map by name (map1, map1-alt-wall,
+        /// map1-alt-all, map2, map3) or a path [default: the `map` in the
+        /// recording's metadata].
+        #[arg(long, value_name = "NAME|PATH", value_parser = segdoom_common::maps::wad_file_arg)]
         wad: Option<PathBuf>,
         /// The map inside the WAD.
         #[arg(long, default_value = "MAP01")]

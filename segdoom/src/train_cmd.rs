@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 use segdoom_actor::acting::PolicyKind;
-use segdoom_cluster::args::RunArgs;
+use segdoom_cluster::args::{RunArgs, WadArgs};
 use segdoom_cluster::config::{DEFAULT_PRESET, Maps, Source};
 use segdoom_cluster::eval::{EvalJob, EvalSummary, evaluate};
 use segdoom_common::bus::{BusArgs, Mode, free_loopback_endpoint};
@@ -18,6 +18,8 @@ pub struct TrainArgs {
     run: RunArgs,
     #[command(flatten)]
     dir: crate::roles_cmd::RunDirArgs,
+    #[command(flatten)]
+    wad: WadArgs,
     /// Actor processes [default: the config's train.actors].
     #[arg(long)]
     actors: Option<u32>,
@@ -25,6 +27,7 @@ pub struct TrainArgs {
 
 /// Runs training to `total_steps` or Ctrl-C, leaving a checkpoint either way.
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
+    let mut wad = Ok(());
     let loaded =
         args.run.load(args.run.resume_source(args.dir.run_dir.as_deref(), args.dir.resume), Maps::Needed, |c| {
             if let Some(n) = args.actors {
@@ -33,7 +36,9 @@ pub fn train(args: TrainArgs) -> anyhow::Result<()> {
             if let Some(n) = args.dir.total_steps {
                 c.learner.ppo.total_steps = n;
             }
+            wad = args.wad.apply(c);
         })?;
+    wad?;
     // The launcher's router takes the command line's bus flags only: the
     // run config's [bus] is how roles reach a cluster's router.
     let job = segdoom_cluster::launch::TrainJob {
@@ -89,6 +94,9 @@ pub struct EvalArgs {
     /// Print the summary as JSON instead of a table.
     #[arg(long)]
     json: bool,
+    /// Where to play: the thesis evaluated its Map 1 agents on every map.
+    #[command(flatten)]
+    wad: WadArgs,
 }
 
 /// Runs `segdoom eval`.
@@ -100,6 +108,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         Some(dir) => Source::File(dir.join("config.toml")),
         None => Source::Preset(DEFAULT_PRESET.into()),
     };
+    let mut wad = Ok(());
     let loaded = args.run.load(default, Maps::Needed, |c| {
         if let Some(n) = args.envs {
             c.actor.envs = n;
@@ -107,7 +116,9 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         c.actor.seed = args.seed;
         c.actor.deterministic = !args.stochastic;
         c.actor.policy = if args.random { PolicyKind::Random } else { PolicyKind::Network };
+        wad = args.wad.apply(c);
     })?;
+    wad?;
     // Its own loopback router unless the command line says where the bus
     // is (the run's [bus] is where it trained, maybe a router long gone).
     let mut bus = args.run.bus.as_role(segdoom_common::tls::Role::Actor);
@@ -144,6 +155,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&s)?);
     } else {
         println!("policy            {}", s.policy);
+        if let segdoom_actor::env::EnvConfig::Doom(d) = &loaded.portable.actor.env {
+            let wad = d.game.wad.as_ref().map_or("vizdoom's multi_deathmatch.wad".into(), |w| w.display().to_string());
+            println!("map               {wad} {}", d.game.map);
+        }
         println!("episodes          {}", s.episodes);
         println!("frags / episode   {:.2} ± {:.2} (standard error)", s.frags_mean, s.frags_stderr);
         println!("deaths / episode  {:.2}", s.deaths_mean);

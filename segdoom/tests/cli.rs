@@ -213,3 +213,38 @@ fn the_example_actor_config_runs() {
     assert!(out.status.success(), "{}", text(&out));
     assert!(text(&out).contains("actor stopped"), "{}", text(&out));
 }
+
+/// `--wad NAME` reaches the game through `segdoom eval`: on Map 2 a random
+/// agent holds the shotgun its ACS hands out, on Map 1 the pistol it spawns
+/// with; a mistyped name or a map on a config without ViZDoom is an error
+/// that says what to pass.
+#[test]
+fn maps_by_name_reach_the_game_and_typos_list_the_names() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("short.toml");
+    // Short episodes: the point is which map plays, not how well.
+    let body = "run = \"maps\"\n[actor]\nenvs = 1\n[actor.env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\
+                [actor.env.game]\nwad = \"maps:bots_deathmatch_map1.wad\"\nbots_cfg = \"maps:bots.cfg\"\n\
+                episode_timeout = 200\n";
+    std::fs::write(&config, body).expect("write");
+    let c = config.to_str().expect("utf8");
+    let mut shares = Vec::new();
+    for wad in ["map2", "map1"] {
+        let out = segdoom(&["eval", "--config", c, "--random", "--episodes", "1", "--json", "--wad", wad], dir.path());
+        assert!(out.status.success(), "{wad}: {}", text(&out));
+        let s: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+        shares.push(s["shotgun_share"].as_f64().expect("shotgun_share"));
+    }
+    assert!(shares[0] > 0.8 && shares[1] < 0.5, "shotgun share on map2, map1: {shares:?}");
+    for args in [
+        vec!["eval", "--random", "--wad", "map4"],
+        vec!["train", "--wad", "Map-2"],
+        vec!["codec", "record", "--out", "x.npz", "--wad", "map5"],
+    ] {
+        let out = segdoom(&args, dir.path());
+        let t = text(&out);
+        assert!(!out.status.success() && t.contains("map1-alt-wall") && t.contains("map3"), "{args:?}: {t}");
+    }
+    let out = segdoom(&["train", "--preset", "cartpole", "--wad", "map2"], dir.path());
+    assert!(!out.status.success() && text(&out).contains("plays no ViZDoom"), "{}", text(&out));
+}
