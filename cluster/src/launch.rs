@@ -66,9 +66,13 @@ struct Role {
 impl Role {
     fn spawn(name: &str, args: &[String], bar: &ProgressBar) -> Result<Self> {
         let exe = std::env::current_exe().map_err(|source| Error::Io { what: "the segdoom binary".into(), source })?;
+        let format = segdoom_common::telemetry::format();
         let mut child = Command::new(exe)
             .args(args)
             .arg("--stop-on-stdin-eof")
+            // The children log as the launcher does (their stderr is a pipe,
+            // so text comes without colour codes).
+            .env("SEGDOOM_LOG_FORMAT", format.as_str())
             .stdin(Stdio::piped())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -81,8 +85,11 @@ impl Role {
                     // A hidden bar (stderr is no terminal) prints nothing:
                     // the roles' lines must still reach the log.
                     if bar.is_hidden() {
+                        // A JSON line stays one JSON object for collectors.
                         #[allow(clippy::print_stderr)]
-                        {
+                        if format == segdoom_common::telemetry::LogFormat::Json {
+                            eprintln!("{line}");
+                        } else {
                             eprintln!("{prefix} | {line}");
                         }
                     } else {
@@ -386,9 +393,21 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     let mut report = TrainReport { run_dir: run_dir.clone(), ..TrainReport::default() };
     let mut stopping = false;
     let mut actors_died = false;
+    // Without a terminal the bar shows nothing: plain lines instead.
+    let mut lines = (bar.is_hidden()).then(|| crate::progress::Lines::new(crate::progress::EVERY));
     let learner_ok = loop {
         if let Some(st) = latest.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take() {
             report = report_of(&st, &run_dir);
+            if let Some(lines) = &mut lines {
+                lines.sample(&crate::progress::Sample {
+                    steps: report.steps,
+                    total,
+                    updates: report.updates,
+                    version: report.version,
+                    ep_rew_mean: report.ep_rew_mean,
+                    frags: st.values.get("ep_frags_mean").copied(),
+                });
+            }
             bar.set_position(report.steps);
             let reward = report.ep_rew_mean.map_or("-".into(), |r| format!("{r:.2}"));
             bar.set_message(format!("v{} ep_rew_mean {reward}", report.version));

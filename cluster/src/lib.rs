@@ -25,6 +25,7 @@ pub mod config;
 pub mod eval;
 pub mod launch;
 pub mod plot;
+pub mod progress;
 pub mod role;
 pub mod router;
 pub mod status;

@@ -22,6 +22,11 @@ struct Cli {
     /// More logging (-v debug, -vv trace); SEGDOOM_LOG=... overrides.
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     verbose: u8,
+    /// Log lines as text (colour only on a terminal) or JSON objects, one a
+    /// line, for log collectors (the processes `segdoom train` starts log
+    /// the same way).
+    #[arg(long, value_enum, global = true, env = "SEGDOOM_LOG_FORMAT", default_value_t, value_name = "FORMAT")]
+    log_format: segdoom_common::telemetry::LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -160,7 +165,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    segdoom_common::telemetry::init(cli.verbose);
+    segdoom_common::telemetry::init_with(cli.verbose, cli.log_format);
     // Before any tensor: every role runs libtorch in this process.
     match segdoom_common::alloc::keep_large_allocations() {
         Some(segdoom_common::alloc::LARGE) => {}

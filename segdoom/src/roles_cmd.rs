@@ -146,18 +146,19 @@ pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
         stop_signals(trigger, args.stop_on_stdin_eof);
         tracing::info!(run = %role.run, dir = %role.run_dir.display(), total_steps = role.config.ppo.total_steps, "learner starting");
         let (progress, session) = tokio::task::spawn_blocking(move || {
-            let mut last = std::time::Instant::now();
+            // `docker compose logs -f learner` has no terminal: plain lines
+            // with what a bar would show, and samples/s between them.
+            let mut lines = segdoom_cluster::progress::Lines::new(PROGRESS_EVERY);
+            let total = role.config.ppo.total_steps;
             let p = segdoom_cluster::role::run_learner(&role, &session, &shutdown, &mut |p| {
-                if last.elapsed() >= PROGRESS_EVERY {
-                    last = std::time::Instant::now();
-                    tracing::info!(
-                        steps = p.steps,
-                        updates = p.updates,
-                        version = p.version,
-                        ep_rew_mean = p.ep_rew_mean.map_or("-".into(), |r| format!("{r:.2}")),
-                        "training"
-                    );
-                }
+                lines.sample(&segdoom_cluster::progress::Sample {
+                    steps: p.steps,
+                    total,
+                    updates: p.updates,
+                    version: p.version,
+                    ep_rew_mean: p.ep_rew_mean,
+                    frags: None,
+                });
             });
             (p, session)
         })
