@@ -457,7 +457,7 @@ impl ActorLoop<'_> {
 
     fn apply_weights(&mut self, bytes: &[u8]) {
         match self.acting.apply(self.run.as_str(), bytes) {
-            Ok(v) if self.config.policy == PolicyKind::Network => tracing::info!(version = v, "new policy weights"),
+            Ok(v) if self.config.policy == PolicyKind::Network => tracing::debug!(version = v, "new policy weights"),
             Ok(_) => {}
             Err(e) => {
                 self.report.weights_rejected += 1;

@@ -47,6 +47,17 @@ impl Drop for Reap {
     }
 }
 
+/// A `segdoom router` listening on `endpoint`, stopped when dropped.
+fn router(endpoint: &str) -> Reap {
+    let child = bin()
+        .args(["router", "--listen", endpoint])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    Reap(child)
+}
+
 fn status(endpoint: &str) -> BTreeMap<(String, String), BTreeMap<String, f64>> {
     run_status(endpoint, RUN)
 }
@@ -292,14 +303,7 @@ fn a_learner_restarted_under_live_actors_takes_over() {
             .map(|f| format!("--- {f}\n{}", std::fs::read_to_string(dir.path().join(f)).unwrap_or_default()))
             .join("\n")
     };
-    let _router = Reap(
-        bin()
-            .args(["router", "--listen", &endpoint])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _router = router(&endpoint);
     let rd = run_dir.to_str().unwrap();
     let mut learner = role(&["learner", "--run-dir", rd], "learner.log");
     let _a0 = role(&["actor", "--id", "actor-0"], "actor-0.log");
@@ -541,14 +545,7 @@ fn a_resumed_learner_process_trains_bit_for_bit_as_an_uninterrupted_one() {
     });
     let config_path = dir.path().join("run.toml");
     std::fs::write(&config_path, config).unwrap();
-    let _router = Reap(
-        bin()
-            .args(["router", "--listen", &endpoint])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let _router = router(&endpoint);
     let learn = |run_dir: &Path, updates: u64, resume: bool, log: &str| {
         let log = std::fs::File::create(dir.path().join(log)).unwrap();
         let mut c = bin();
