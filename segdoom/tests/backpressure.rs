@@ -323,7 +323,7 @@ fn rejected(s: &std::collections::BTreeMap<(String, String), std::collections::B
 /// key, one every 3 s: 20 s here, the 2 minutes under
 /// `SEGDOOM_FAULTS_FULL=1`) while a 2-actor CartPole run trains: its
 /// resident memory stays within what it is configured to hold (its queue
-/// and one message being copied out of zenoh's buffers) + 20 %,
+/// and one message, in zenoh's buffers and copied out of them) + 20 %,
 /// every flood message is refused and counted, and training goes on at
 /// nearly its speed.
 #[test]
@@ -428,9 +428,10 @@ fn a_flood_of_large_rollouts_stays_within_the_learners_cap() {
     let mut train = train;
     let _ = train.wait();
     assert!(refused >= f64::from(sent), "{refused} refusals of {sent} flood messages: {s:?}");
-    // The queue's bound plus one message being copied out of zenoh's
-    // buffers (the chunk's frames then share that copy), plus 20 %.
-    let allowed_mib = 1.2 * (QUEUE_MIB + MAX_MESSAGE_MIB) as f64;
+    // The queue's bound plus one message in flight twice over: reassembled
+    // in zenoh's buffers and copied out of them (the chunk's frames then
+    // share that copy), plus 20 %. Measured peaks: +102 to +172 MiB.
+    let allowed_mib = 1.2 * (QUEUE_MIB + 2 * MAX_MESSAGE_MIB) as f64;
     assert!(
         mb(peak_kb.saturating_sub(baseline_kb)) <= allowed_mib,
         "peak RSS {:.0} MiB over a baseline of {:.0} MiB",
