@@ -277,6 +277,25 @@ impl DoomGame {
         Ok(())
     }
 
+    /// Lets `tics` tics pass with no button pressed: the bot-only
+    /// baseline's observer (the 18 thesis actions have no idle one).
+    pub fn idle(&mut self, tics: u32) -> Result<()> {
+        let none = vec![0.0_f64; actions::BUTTONS.len()];
+        segdoom_pyhost::with_python(|py| {
+            self.game.bind(py).call_method1("make_action", (none, tics.max(1))).map(drop)
+        })?;
+        Ok(())
+    }
+
+    /// One game variable by its ViZDoom name (`PLAYER3_FRAGCOUNT`, ...),
+    /// read from the engine whether or not it is among [`VARIABLES`].
+    pub fn variable(&self, name: &str) -> Result<f64> {
+        Ok(segdoom_pyhost::with_python(|py| {
+            let v = py.import("vizdoom")?.getattr("GameVariable")?.getattr(name)?;
+            self.game.bind(py).call_method1("get_game_variable", (v,))?.extract()
+        })?)
+    }
+
     /// The configuration this engine runs.
     pub fn config(&self) -> &GameConfig {
         &self.config

@@ -57,6 +57,15 @@ pub struct EvalSummary {
     pub return_mean: f64,
     /// Share of steps with the shotgun selected.
     pub shotgun_share: f64,
+    /// Mean online mIoU of the served masks against the ground truth, over
+    /// the episodes that acted on predicted masks (none: `None`).
+    pub online_miou: Option<f64>,
+}
+
+/// The run an evaluation plays under on its bus: its own, so a training run
+/// on the same bus never sees it (and a segmentation service serves it).
+pub fn eval_run() -> String {
+    format!("eval-{}", std::process::id())
 }
 
 fn mean(v: &[f64]) -> f64 {
@@ -83,6 +92,10 @@ impl EvalSummary {
             damage_mean: mean(&col(|e| e.damage)),
             return_mean: mean(&col(|e| e.total_reward)),
             shotgun_share: mean(&col(segdoom_learner::metrics::shotgun_share)),
+            online_miou: {
+                let m: Vec<f64> = eps.iter().filter_map(|e| e.online_miou.map(f64::from)).collect();
+                (!m.is_empty()).then(|| mean(&m))
+            },
         }
     }
 }
@@ -94,7 +107,7 @@ pub fn evaluate(job: &EvalJob<'_>, session: &zenoh::Session, shutdown: &Shutdown
     }
     let mut actor = job.actor.clone();
     // A run of its own, so a training run on the same bus never sees it.
-    actor.run = format!("eval-{}", std::process::id());
+    actor.run = eval_run();
     actor.id = Some("eval".into());
     actor.rollout_steps = None;
     actor.capture |= job.record.is_some();
@@ -187,6 +200,175 @@ pub fn evaluate(job: &EvalJob<'_>, session: &zenoh::Session, shutdown: &Shutdown
     report??;
     if (done.len() as u64) < job.episodes && !shutdown.is_triggered() {
         return Err(Error::Run(format!("the actor stopped after {} of {} episodes", done.len(), job.episodes)));
+    }
+    Ok(done)
+}
+
+/// What a bot-only evaluation plays (`segdoom eval --bots-only`).
+pub struct BotsJob<'a> {
+    /// The game: map, timeout and engine arguments as the agents played.
+    pub game: segdoom_actor::game::GameConfig,
+    /// Engines in parallel, each on its own thread.
+    pub envs: u32,
+    /// Episodes to finish, over all engines.
+    pub episodes: u64,
+    /// Engine `i` plays seed `seed + i`.
+    pub seed: u64,
+    /// Rows go here as episodes finish.
+    pub out: Option<&'a Path>,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// The bot-only baseline's summary: the best bot's frags per episode, the
+/// thesis' score for the "ZCajun bots" rows.
+#[derive(Debug, Clone, Serialize)]
+pub struct BotsSummary {
+    /// Always "bots": the row's name in tables.
+    pub policy: String,
+    /// Episodes finished.
+    pub episodes: usize,
+    /// Mean of the best bot's frags per episode.
+    pub frags_mean: f64,
+    /// Standard error of that mean.
+    pub frags_stderr: f64,
+    /// The highest best-bot score seen in any episode.
+    pub frags_max: f64,
+    /// Mean frags of each bot (in player order), over the episodes.
+    pub bot_frags_mean: Vec<f64>,
+    /// Deaths of the observer over all episodes (0 when the protocol held).
+    pub observer_deaths: f64,
+    /// Frags of the observer over all episodes (0: it never shoots).
+    pub observer_frags: f64,
+}
+
+fn mean_stderr(v: &[f64]) -> (f64, f64) {
+    let m = mean(v);
+    if v.len() < 2 {
+        return (m, f64::NAN);
+    }
+    let var = v.iter().map(|f| (f - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64;
+    (m, (var / v.len() as f64).sqrt())
+}
+
+impl BotsSummary {
+    /// The summary of `eps`.
+    pub fn of(eps: &[segdoom_actor::bots::BotEpisode]) -> Self {
+        let best: Vec<f64> = eps.iter().map(segdoom_actor::bots::BotEpisode::best).collect();
+        let (frags_mean, frags_stderr) = mean_stderr(&best);
+        let bots = eps.iter().map(|e| e.bot_frags.len()).max().unwrap_or(0);
+        Self {
+            policy: "bots".into(),
+            episodes: eps.len(),
+            frags_mean,
+            frags_stderr,
+            frags_max: best.iter().copied().fold(f64::NAN, f64::max),
+            bot_frags_mean: (0..bots)
+                .map(|b| mean(&eps.iter().filter_map(|e| e.bot_frags.get(b).copied()).collect::<Vec<_>>()))
+                .collect(),
+            observer_deaths: eps.iter().map(|e| e.observer_deaths).sum(),
+            observer_frags: eps.iter().map(|e| e.observer_frags).sum(),
+        }
+    }
+}
+
+/// One row per bot-only episode: `frags` is the best bot's, so tables read
+/// agents' and bots' CSVs alike; then each bot's.
+struct BotCsv {
+    path: std::path::PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl BotCsv {
+    fn create(path: &Path) -> Result<Self> {
+        use std::io::Write;
+        let io = |e: std::io::Error| Error::Run(format!("{}: {e}", path.display()));
+        let mut out = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
+        let bots = (1..=segdoom_actor::bots::BOTS).map(|b| format!("bot{b}_frags")).collect::<Vec<_>>().join(",");
+        writeln!(out, "episode,env,frags,{bots},observer_frags,observer_deaths,players").map_err(io)?;
+        Ok(Self { path: path.to_path_buf(), out })
+    }
+
+    fn record(&mut self, episode: usize, env: u32, e: &segdoom_actor::bots::BotEpisode) -> Result<()> {
+        use std::io::Write;
+        let bots = e.bot_frags.iter().map(f64::to_string).collect::<Vec<_>>().join(",");
+        writeln!(
+            self.out,
+            "{episode},{env},{},{bots},{},{},{}",
+            e.best(),
+            e.observer_frags,
+            e.observer_deaths,
+            e.players
+        )
+        .and_then(|()| self.out.flush())
+        .map_err(|err| Error::Run(format!("{}: {err}", self.path.display())))
+    }
+}
+
+/// Plays `job.episodes` bot-only episodes on `job.envs` engines in parallel
+/// and returns them in the order they finished.
+pub fn evaluate_bots(job: &BotsJob<'_>, shutdown: &Shutdown) -> Result<Vec<segdoom_actor::bots::BotEpisode>> {
+    use segdoom_actor::bots::{BOTS, BotMatch};
+    use std::sync::atomic::{AtomicU64, Ordering};
+    if job.episodes == 0 {
+        return Err(Error::Run("--episodes must be at least 1".into()));
+    }
+    let envs = job.envs.clamp(1, u32::try_from(job.episodes).unwrap_or(u32::MAX));
+    let mut csv = job.out.map(BotCsv::create).transpose()?;
+    let bar = if job.progress { ProgressBar::new(job.episodes) } else { ProgressBar::hidden() };
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} bot-only episodes {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    // Episodes are claimed one at a time, so fast engines play more and the
+    // total is exact.
+    let claimed = AtomicU64::new(0);
+    let (tx, rx) = channel::<(u32, Result<segdoom_actor::bots::BotEpisode>)>();
+    let mut done = Vec::new();
+    std::thread::scope(|s| -> Result<()> {
+        for i in 0..envs {
+            let tx = tx.clone();
+            let (claimed, shutdown) = (&claimed, shutdown);
+            let mut game = job.game.clone();
+            game.seed = Some(job.seed.wrapping_add(u64::from(i)) as u32);
+            s.spawn(move || {
+                let mut m = match BotMatch::start(game) {
+                    Ok(m) => m,
+                    Err(e) => return drop(tx.send((i, Err(e.into())))),
+                };
+                while !shutdown.is_triggered() && claimed.fetch_add(1, Ordering::SeqCst) < job.episodes {
+                    let r = m.play_episode().map_err(Error::from);
+                    let failed = r.is_err();
+                    if tx.send((i, r)).is_err() || failed {
+                        return;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        for (env, r) in rx {
+            let e = r?;
+            if e.players != BOTS + 1 {
+                return Err(Error::Run(format!(
+                    "{} of the {BOTS} bots joined the game: check the bots file (bots_cfg) and the engine's \
+                     player limit",
+                    e.players.saturating_sub(1)
+                )));
+            }
+            if let Some(c) = csv.as_mut() {
+                c.record(done.len(), env, &e)?;
+            }
+            done.push(e);
+            let s = BotsSummary::of(&done);
+            bar.set_position(done.len() as u64);
+            bar.set_message(format!("best bot's mean frags {:.2}", s.frags_mean));
+        }
+        Ok(())
+    })?;
+    bar.finish_and_clear();
+    if (done.len() as u64) < job.episodes && !shutdown.is_triggered() {
+        return Err(Error::Run(format!("the engines stopped after {} of {} episodes", done.len(), job.episodes)));
     }
     Ok(done)
 }

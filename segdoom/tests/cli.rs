@@ -248,3 +248,46 @@ fn maps_by_name_reach_the_game_and_typos_list_the_names() {
     let out = segdoom(&["train", "--preset", "cartpole", "--wad", "map2"], dir.path());
     assert!(!out.status.success() && text(&out).contains("plays no ViZDoom"), "{}", text(&out));
 }
+
+/// `segdoom eval --bots-only`: the thesis' bot-only protocol really plays 9
+/// bots around an observer that neither scores nor dies (without
+/// `bot_observer 1` it died 1 to 3 times per 2,000 tics here), and the CSV's
+/// `frags` is the best bot's.
+#[test]
+fn bots_only_baseline_plays_nine_bots_around_a_passive_observer() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("bots.toml");
+    // 60 s of game: long enough for the best bot to frag, short for CI.
+    let body = "run = \"bots\"\n[actor]\nenvs = 2\n[actor.env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\
+                [actor.env.game]\nwad = \"maps:bots_deathmatch_map1.wad\"\nbots_cfg = \"maps:bots.cfg\"\n\
+                episode_timeout = 2100\n";
+    std::fs::write(&config, body).expect("write");
+    let (c, csv) = (config.to_str().expect("utf8"), dir.path().join("bots.csv"));
+    let args =
+        ["eval", "--config", c, "--bots-only", "--episodes", "3", "--json", "--out", csv.to_str().expect("utf8")];
+    let out = segdoom(&args, dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert_eq!(s["episodes"], 3, "{s}");
+    assert_eq!(s["observer_deaths"], 0.0, "the observer died: {s}");
+    assert_eq!(s["observer_frags"], 0.0, "the observer scored: {s}");
+    assert_eq!(s["bot_frags_mean"].as_array().expect("per bot").len(), 9, "{s}");
+    let table = std::fs::read_to_string(&csv).expect("csv");
+    let mut lines = table.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no {name} in {header:?}"));
+    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|v| v.parse().expect("number")).collect()).collect();
+    assert_eq!(rows.len(), 3, "{table}");
+    let mut total = 0.0;
+    for r in &rows {
+        let bots: Vec<f64> = (1..=9).map(|b| r[col(&format!("bot{b}_frags"))]).collect();
+        let best = bots.iter().copied().fold(f64::MIN, f64::max);
+        assert_eq!(r[col("frags")], best, "frags is not the best bot's: {table}");
+        assert_eq!(r[col("players")], 10.0, "{table}");
+        assert_eq!((r[col("observer_frags")], r[col("observer_deaths")]), (0.0, 0.0), "{table}");
+        total += bots.iter().sum::<f64>();
+    }
+    assert!(total > 0.0, "no bot fragged anyone in 3 minutes of game: {table}");
+    let out = segdoom(&["eval", "--bots-only", "--random"], dir.path());
+    assert!(!out.status.success() && text(&out).contains("--random"), "{}", text(&out));
+}

@@ -120,6 +120,26 @@ fn a_model_trained_on_recorded_frames_segments_new_games() {
     assert!(table.status.success(), "{}", text(&table));
     let t = String::from_utf8_lossy(&table.stdout);
     assert!(t.contains("Floor.") && t.contains("DoomP.") && t.contains("0.846"), "{t}");
+
+    // The "RT" evaluation: `segdoom eval --segmenter` serves the model on
+    // its own bus and acts on its masks; their online mIoU is close to the
+    // recorded frames' (a random-policy game, as both recordings were).
+    let config = dir.path().join("rt.toml");
+    let body = format!(
+        "run = \"rt\"\n[actor]\nenvs = 2\n[actor.env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\
+         [actor.env.game]\n{}",
+        game_section(350)
+    );
+    std::fs::write(&config, body).unwrap();
+    let rt = bin()
+        .args(["eval", "--config", config.to_str().unwrap(), "--random", "--episodes", "2", "--json"])
+        .args(["--segmenter", out_dir.to_str().unwrap(), "--seed", "5"])
+        .output()
+        .unwrap();
+    let rt = json(&rt);
+    eprintln!("RT evaluation: {rt}");
+    let (online, offline) = (rt["online_miou"].as_f64(), row["miou"].as_f64().unwrap());
+    assert!(online.is_some_and(|m| (m - offline).abs() < 0.15), "online mIoU {online:?}, recorded frames' {offline}");
 }
 
 /// Episode summaries a subscriber saw.
