@@ -16,12 +16,15 @@
 //! - [`palette`]: the fixed class colours of masks.
 //! - [`wad`], [`heatmap`]: the thesis' density heatmap over the map outline.
 //! - [`video`]: RGB and mask side by side as an animated GIF.
+//! - [`export`]: segmentation datasets as Pascal VOC directories or `.npz`
+//!   files, for tools that do not read MCAP.
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 use std::path::PathBuf;
 
+pub mod export;
 pub mod heatmap;
 pub mod palette;
 pub mod read;

@@ -254,7 +254,8 @@ enum ReplayJob {
     },
     /// A segmentation dataset: the capture frames holding both RGB and the
     /// ground-truth mask, as an MCAP file of CaptureFrames (what
-    /// `segdoom segmenter train --data` reads).
+    /// `segdoom segmenter train --data` reads), a Pascal VOC directory or
+    /// one numpy `.npz` per episode.
     Dataset {
         /// The recordings.
         #[arg(required = true)]
@@ -262,10 +263,34 @@ enum ReplayJob {
         /// Keep every n-th frame (consecutive frames are near duplicates).
         #[arg(long, default_value_t = 1)]
         every: u64,
-        /// The dataset file to write.
+        /// mcap: one file of CaptureFrames, kept encoded. voc: a directory
+        /// in the Pascal VOC layout (JPEGImages/ RGB PNGs,
+        /// SegmentationClass/ palette PNGs whose pixel values are the class
+        /// ids, ImageSets/Segmentation/{train,val}.txt, classes.json). npz: a
+        /// directory of one .npz per episode (rgb, ss, step, action, reward)
+        /// and classes.json.
+        #[arg(long, value_enum, default_value_t = DatasetFormat::Mcap)]
+        format: DatasetFormat,
+        /// voc: the share of 50-frame blocks held out in val.txt (thesis: a
+        /// 90/10 split).
+        #[arg(long, default_value_t = 0.1)]
+        val_fraction: f64,
+        /// The dataset file (mcap) or directory (voc, npz: new or empty) to
+        /// write.
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// What `replay dataset` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum DatasetFormat {
+    /// One MCAP file of CaptureFrames.
+    Mcap,
+    /// The Pascal VOC segmentation layout.
+    Voc,
+    /// One numpy .npz per episode.
+    Npz,
 }
 
 /// Runs `segdoom replay`.
@@ -279,7 +304,9 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         ReplayJob::Video { files, actor, env, episode, fps, max_frames, out } => {
             video(&files, (actor.as_deref(), env, episode), fps, max_frames, &out)
         }
-        ReplayJob::Dataset { files, every, out } => dataset(&files, every, &out),
+        ReplayJob::Dataset { files, every, format, val_fraction, out } => {
+            dataset(&files, every, format, val_fraction, &out)
+        }
     }
 }
 
@@ -466,11 +493,41 @@ fn video(
     Ok(())
 }
 
-fn dataset(files: &[PathBuf], every: u64, out: &std::path::Path) -> anyhow::Result<()> {
+fn dataset(
+    files: &[PathBuf],
+    every: u64,
+    format: DatasetFormat,
+    val_fraction: f64,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
     if every == 0 {
         bail!("--every must be at least 1");
     }
-    let (kept, seen) = segdoom_eplog::write::dataset(&read(files)?, files, every, out)?;
-    tracing::info!(frames = kept, of = seen, out = %out.display(), "dataset");
+    if format == DatasetFormat::Voc && !(0.0..0.9).contains(&val_fraction) {
+        bail!("--val-fraction {val_fraction}: hold out at least 0 and less than 0.9 of the frames (thesis: 0.1)");
+    }
+    let logs = read(files)?;
+    match format {
+        DatasetFormat::Mcap => {
+            let (kept, seen) = segdoom_eplog::write::dataset(&logs, files, every, out)?;
+            tracing::info!(frames = kept, of = seen, out = %out.display(), "dataset");
+        }
+        DatasetFormat::Voc | DatasetFormat::Npz => {
+            let done = if format == DatasetFormat::Voc {
+                segdoom_eplog::export::voc(&logs, files, every, val_fraction, out)?
+            } else {
+                segdoom_eplog::export::npz(&logs, files, every, out)?
+            };
+            tracing::info!(
+                frames = done.frames,
+                of = done.seen,
+                episodes = done.episodes,
+                train = done.train,
+                val = done.val,
+                out = %out.display(),
+                "dataset"
+            );
+        }
+    }
     Ok(())
 }

@@ -169,6 +169,7 @@ fn a_recorded_deathmatch_reads_back_everywhere() {
     let data = LogFile::open(&ds).unwrap();
     assert_eq!(data.of_type("segdoom.v1.CaptureFrame").count() as u64, (2 * STEPS).div_ceil(3));
     assert_eq!(data.messages.len(), data.of_type("segdoom.v1.CaptureFrame").count());
+    exports_read_back_with_pillow_and_numpy(dir.path(), &file, &log);
 
     // publish --same-run: the same messages come back on the bus, under their keys.
     let ep = free_endpoint();
@@ -517,4 +518,62 @@ fn a_full_disk_ends_the_file_at_its_last_complete_chunk() {
     drop(_sub);
     drop(episodes);
     let _ = session.close().wait();
+}
+
+/// `replay dataset --format voc|npz` of `file`: Pillow reads the VOC
+/// directory and numpy the npz files, and every frame they hold equals the
+/// recording's (masks byte for byte, RGB by CRC-32), with the palette the
+/// mask colours and the train/val lists a partition of the frames.
+fn exports_read_back_with_pillow_and_numpy(dir: &Path, file: &Path, log: &LogFile) {
+    let (voc, npz) = (dir.join("voc"), dir.join("npz"));
+    for (format, out) in [("voc", &voc), ("npz", &npz)] {
+        let o = bin()
+            .args(["replay", "dataset", file.to_str().unwrap(), "--every", "3", "--format", format])
+            .args(["--out", out.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{format}: {}", text(&o));
+    }
+    // An export never mixes with older files.
+    let again = bin()
+        .args(["replay", "dataset", file.to_str().unwrap(), "--format", "npz", "--out", npz.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!again.status.success() && text(&again).contains("not an empty directory"), "{}", text(&again));
+
+    let (mut frames, mut masks, mut shape) = (Vec::new(), Vec::new(), (0, 0));
+    for m in log.of_type("segdoom.v1.CaptureFrame") {
+        let f: segdoom_proto::v1::CaptureFrame = m.decode().unwrap();
+        let (Some(rgb), Some(ss)) = (&f.rgb, &f.ss) else { continue };
+        shape = (ss.height, ss.width);
+        masks.extend(segdoom_eplog::write::decode_frame(ss).unwrap());
+        let crc = segdoom_eplog::export::crc32(&segdoom_eplog::write::decode_frame(rgb).unwrap());
+        frames.push(serde_json::json!([f.actor_id, f.env_index, f.episode, f.step, crc]));
+    }
+    let meta = dir.join("expected.json");
+    let body = serde_json::json!({ "height": shape.0, "width": shape.1, "frames": frames });
+    std::fs::write(&meta, body.to_string()).unwrap();
+    let data = dir.join("expected.bin");
+    std::fs::write(&data, &masks).unwrap();
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../python/checks/dataset_export.py");
+    let out = Command::new(env!("SEGDOOM_PYTHON_EXE")).arg(script).args([&voc, &npz, &meta, &data]).output().unwrap();
+    assert!(out.status.success(), "python readers: {}", text(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let kept = (2 * STEPS).div_ceil(3);
+    for format in ["voc", "npz"] {
+        let v = &r[format];
+        assert_eq!(v["frames"], kept, "{format}: {v}");
+        assert_eq!(v["masks_equal"], kept, "{format}: {v}");
+        assert_eq!(v["rgb_equal"], kept, "{format}: {v}");
+        assert_eq!(v["unknown_frames"], 0, "{format}: {v}");
+        assert_eq!(v["classes_ok"], true, "{format}: {v}");
+    }
+    let v = &r["voc"];
+    assert_eq!(v["modes"], serde_json::json!(["P", "RGB"]), "{v}");
+    assert_eq!((&v["palette_ok"], &v["sets_ok"]), (&serde_json::json!(true), &serde_json::json!(true)), "{v}");
+    // 100 frames make two 50-frame blocks: at least one is held out, never both.
+    assert!(v["val"].as_u64().unwrap() > 0 && v["train"].as_u64().unwrap() >= v["val"].as_u64().unwrap(), "{v}");
+    let v = &r["npz"];
+    assert_eq!(v["arrays_ok"], true, "{v}");
+    assert!(v["files"].as_u64().unwrap() >= 4, "an npz per episode, two whole episodes per env: {v}");
 }
