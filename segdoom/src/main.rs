@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod codec_cmd;
+mod import_cmd;
 mod log_cmd;
 mod roles_cmd;
 mod segmenter_cmd;
@@ -82,6 +83,11 @@ enum Command {
     /// Benchmarks with their baselines measured in the same run.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Bring in agents trained elsewhere: `import sb3 MODEL.zip --out RUN`
+    /// turns a Stable-Baselines3 PPO agent with the thesis network (the
+    /// thesis' published ones) into a run `segdoom eval --checkpoint RUN` plays.
+    #[command(subcommand)]
+    Import(import_cmd::ImportCommand),
 }
 
 /// `segdoom certs` arguments.
@@ -155,6 +161,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Recorder(args) => log_cmd::recorder(args),
         Command::Replay(args) => log_cmd::replay(args),
         Command::Segmenter(c) => segmenter_cmd::segmenter(c),
+        Command::Import(c) => import_cmd::import(c),
         Command::Bench(BenchCommand::Actor(args)) => bench::actor::actor(args),
         Command::Bench(BenchCommand::Learner(args)) => bench::learner::learner(args),
         Command::Bench(BenchCommand::Train(args)) => bench::train::train(args),

@@ -65,14 +65,7 @@ impl ModelArgs {
         let Some(given) = self.model.as_deref().or(fallback) else {
             bail!("say which model: --model FILE|DIR (or `model` in the run config's [segmenter])");
         };
-        let device = self.device.apply()?;
-        let path = if given.is_dir() { given.join("best.safetensors") } else { given.to_path_buf() };
-        let path = if path.exists() || !given.is_dir() { path } else { given.join("model.safetensors") };
-        let mut model = Segmenter::load(&path, self.backbone.map(ModelSpec::new), device)?;
-        if self.bf16 || bf16 {
-            model.use_bf16();
-        }
-        Ok(model)
+        crate::train_cmd::load_segmenter(given, self.backbone, self.device.apply()?, self.bf16 || bf16)
     }
 }
 
@@ -129,6 +122,12 @@ pub struct TrainArgs {
     /// e.g. pretrained ones you converted, or a segdoom model).
     #[arg(long, value_name = "FILE")]
     init: Option<PathBuf>,
+    /// Load every --init weight by name but the final classifier, which
+    /// starts fresh for segdoom's 13 classes: for torchvision's COCO models
+    /// (21 classes), exported by python/segmenter/export_torchvision.py
+    /// --classes 21 --weights FILE.pth.
+    #[arg(long, requires = "init")]
+    replace_head: bool,
     #[command(flatten)]
     device: DeviceArgs,
     /// Print the final report as JSON.
@@ -198,6 +197,7 @@ fn train_cmd(a: TrainArgs) -> anyhow::Result<()> {
         seed: a.seed,
         max_minutes: a.max_minutes,
         init: a.init.clone(),
+        replace_head: a.replace_head,
     };
     let (_runtime, shutdown) = signals()?;
     let progress =

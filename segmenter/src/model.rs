@@ -466,6 +466,52 @@ impl ModuleT for DeepLabV3 {
 /// Metadata key of the model spec in a segdoom segmenter file.
 pub const SPEC_KEY: &str = "segdoom.segmenter";
 
+/// The prefix of the final classifier's tensors (`weight`, `bias`):
+/// torchvision's `DeepLabHead` index 4, the one layer whose shape depends
+/// on the classes.
+pub const CLASSIFIER: &str = "classifier.4.";
+
+/// The most classes a classifier being replaced may have (COCO's has 21,
+/// ADE20K's 150).
+const MAX_CLASSES: usize = 4096;
+
+fn weights_error(e: segdoom_policy::Error) -> Error {
+    match e {
+        segdoom_policy::Error::Weights(m) => {
+            Error::Weights(format!("{m} (a model of another backbone, or not a model file?)"))
+        }
+        other => Error::Weights(other.to_string()),
+    }
+}
+
+/// The spec in a segdoom file's metadata, else `fallback`.
+fn spec_of(bytes: &[u8], fallback: Option<ModelSpec>) -> Result<ModelSpec> {
+    match segdoom_policy::weights::safetensors_metadata(bytes, SPEC_KEY).map_err(weights_error)? {
+        Some(json) => serde_json::from_str(&json).map_err(|e| Error::Weights(format!("{SPEC_KEY}: {e}"))),
+        None => fallback.ok_or_else(|| {
+            Error::Weights(format!(
+                "no {SPEC_KEY} metadata (a torchvision export?): say which backbone it has with --backbone"
+            ))
+        }),
+    }
+}
+
+/// The classes of the final classifier in a safetensors file (the first
+/// dimension of its rank-4 `classifier.4.weight`), read from the header
+/// alone; `None` when the file has none or no readable header (loading
+/// then reports what is wrong).
+fn classifier_classes(bytes: &[u8]) -> Option<usize> {
+    // safetensors: an 8-byte little-endian header length, then a JSON
+    // header naming each tensor's dtype, shape and offsets.
+    let len = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8usize.checked_add(len)?)?).ok()?;
+    let shape = header.get(format!("{CLASSIFIER}weight"))?.get("shape")?.as_array()?;
+    if shape.len() != 4 {
+        return None;
+    }
+    shape[0].as_u64().and_then(|n| usize::try_from(n).ok())
+}
+
 /// ImageNet mean and standard deviation per RGB channel (the thesis'
 /// normalisation, torchvision's pretrained backbones').
 pub const IMAGENET_MEAN: [f64; 3] = [0.485, 0.456, 0.406];
@@ -536,7 +582,9 @@ impl Segmenter {
     /// Loads a model file: a segdoom file carries its spec in its metadata;
     /// a torchvision export (python/segmenter/export_torchvision.py) needs
     /// `fallback` for it. Every tensor must match by name and shape
-    /// (`num_batches_tracked` and `aux_classifier.*` are ignored).
+    /// (`num_batches_tracked` and `aux_classifier.*` are ignored); a
+    /// classifier of other classes is refused with a pointer to
+    /// [`Segmenter::load_replacing_head`] (`--replace-head`).
     pub fn load(path: &Path, fallback: Option<ModelSpec>, device: Device) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::Io(format!("{}: {e}", path.display())))?;
         Self::from_bytes(&bytes, fallback, device).map_err(|e| match e {
@@ -547,22 +595,80 @@ impl Segmenter {
 
     /// [`Segmenter::load`] from the file's bytes.
     pub fn from_bytes(bytes: &[u8], fallback: Option<ModelSpec>, device: Device) -> Result<Self> {
-        let werr = |e: segdoom_policy::Error| match e {
-            segdoom_policy::Error::Weights(m) => {
-                Error::Weights(format!("{m} (a model of another backbone, or not a model file?)"))
+        let spec = spec_of(bytes, fallback)?;
+        if let Some(found) = classifier_classes(bytes)
+            && found != spec.classes as usize
+        {
+            return Err(Error::Weights(format!(
+                "its classifier ({CLASSIFIER}weight) predicts {found} classes and this model {} (a torchvision model \
+                 trained on other classes, e.g. COCO's 21?): `segdoom segmenter train --init FILE --replace-head` \
+                 starts from every other weight with a fresh {}-class classifier",
+                spec.classes, spec.classes
+            )));
+        }
+        Self::with_weights(spec, bytes, device)
+    }
+
+    /// Loads a model file but its final classifier ([`CLASSIFIER`]), which
+    /// is made fresh for `classes` classes: what fine-tuning a torchvision
+    /// model trained on other classes (COCO's 21) starts from, as the thesis
+    /// started DeepLabV3 from pretrained weights (DESIGN.md section 5).
+    /// Every other tensor must match by name and shape, as in
+    /// [`Segmenter::load`]; the spec comes from the file's metadata or
+    /// `fallback`, with `classes` classes.
+    pub fn load_replacing_head(path: &Path, fallback: Option<ModelSpec>, classes: u32, device: Device) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::Io(format!("{}: {e}", path.display())))?;
+        Self::from_bytes_replacing_head(&bytes, fallback, classes, device).map_err(|e| match e {
+            Error::Weights(m) => Error::Weights(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    /// [`Segmenter::load_replacing_head`] from the file's bytes.
+    pub fn from_bytes_replacing_head(
+        bytes: &[u8],
+        fallback: Option<ModelSpec>,
+        classes: u32,
+        device: Device,
+    ) -> Result<Self> {
+        if classes == 0 {
+            return Err(Error::Config("a classifier needs at least one class".into()));
+        }
+        let spec = spec_of(bytes, fallback)?;
+        let found = classifier_classes(bytes).ok_or_else(|| {
+            Error::Weights(format!(
+                "no {CLASSIFIER}weight of rank 4: not a DeepLabV3 file (torchvision's or segdoom's)"
+            ))
+        })?;
+        // A bound before building a layer of that size from a file's header.
+        if !(1..=MAX_CLASSES).contains(&found) {
+            return Err(Error::Weights(format!(
+                "{CLASSIFIER}weight predicts {found} classes: not a segmentation model's classifier"
+            )));
+        }
+        // Loaded whole and strictly at its own class count first, so every
+        // other tensor is checked by name and shape as a plain load checks it.
+        let source = Self::with_weights(ModelSpec { classes: found as u32, ..spec.clone() }, bytes, device)?;
+        let fresh = Self::new(ModelSpec { classes, ..spec }, device);
+        let from = source.vs.variables();
+        tch::no_grad(|| -> Result<()> {
+            for (name, mut var) in fresh.vs.variables() {
+                if name.starts_with(CLASSIFIER) {
+                    continue;
+                }
+                let src = from.get(&name).ok_or_else(|| Error::Weights(format!("missing tensor {name}")))?;
+                var.f_copy_(src)?;
             }
-            other => Error::Weights(other.to_string()),
-        };
-        let spec = match segdoom_policy::weights::safetensors_metadata(bytes, SPEC_KEY).map_err(werr)? {
-            Some(json) => serde_json::from_str(&json).map_err(|e| Error::Weights(format!("{SPEC_KEY}: {e}")))?,
-            None => fallback.ok_or_else(|| {
-                Error::Weights(format!(
-                    "no {SPEC_KEY} metadata (a torchvision export?): say which backbone it has with --backbone"
-                ))
-            })?,
-        };
+            Ok(())
+        })?;
+        tracing::info!(from = found, to = classes, "replaced the classifier; every other weight loaded");
+        Ok(fresh)
+    }
+
+    /// A model of `spec` with every tensor of `bytes`, checked.
+    fn with_weights(spec: ModelSpec, bytes: &[u8], device: Device) -> Result<Self> {
         let s = Self::new(spec, device);
-        segdoom_policy::weights::load_var_store(&s.vs, bytes, &["aux_classifier."]).map_err(werr)?;
+        segdoom_policy::weights::load_var_store(&s.vs, bytes, &["aux_classifier."]).map_err(weights_error)?;
         if let Some(name) = s.non_finite() {
             return Err(Error::Weights(format!(
                 "{name} holds NaN or infinite values (the weights of a diverged training run?)"

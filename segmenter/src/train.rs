@@ -48,6 +48,11 @@ pub struct TrainOptions {
     pub max_minutes: Option<f64>,
     /// Weights to start from (a torchvision export or a segdoom model).
     pub init: Option<PathBuf>,
+    /// Start from every weight of `init` but its final classifier, which is
+    /// made fresh for `spec.classes` (a torchvision model trained on COCO's
+    /// 21 classes, as the thesis started from pretrained weights).
+    #[serde(default)]
+    pub replace_head: bool,
 }
 
 impl Default for TrainOptions {
@@ -62,6 +67,7 @@ impl Default for TrainOptions {
             seed: 0,
             max_minutes: None,
             init: None,
+            replace_head: false,
         }
     }
 }
@@ -75,6 +81,9 @@ impl TrainOptions {
         }
         if self.batch < 2 {
             return bad(format!("batch = {}: batch norm needs at least 2 frames per step (thesis: 32)", self.batch));
+        }
+        if self.replace_head && self.init.is_none() {
+            return bad("--replace-head replaces the classifier of the --init weights: give --init FILE".into());
         }
         if !(self.lr > 0.0 && self.lr_end > 0.0) {
             return bad(format!("learning rates must be positive (lr {}, lr_end {})", self.lr, self.lr_end));
@@ -198,6 +207,9 @@ pub fn train(
         }
         tch::manual_seed(options.seed as i64);
         let model = match &options.init {
+            Some(p) if options.replace_head => {
+                Segmenter::load_replacing_head(p, Some(options.spec.clone()), options.spec.classes, device)?
+            }
             Some(p) => Segmenter::load(p, Some(options.spec.clone()), device)?,
             None => Segmenter::new(options.spec.clone(), device),
         };
