@@ -86,6 +86,7 @@ pub fn init() -> Result<()> {
         if !sp.is_dir() {
             return Err(Error::MissingVenv(sp).to_string());
         }
+        set_home();
         Python::attach(|py| -> PyResult<()> {
             let globals = pyo3::types::PyDict::new(py);
             globals.set_item("SITE", sp.to_string_lossy().as_ref())?;
@@ -97,6 +98,31 @@ pub fn init() -> Result<()> {
     })
     .clone()
     .map_err(Error::Python)
+}
+
+/// Points the interpreter at the standard library of the libpython it was
+/// built against (the venv's base interpreter), unless `PYTHONHOME` says
+/// otherwise. Left to itself, an embedded interpreter guesses its prefix
+/// from PATH: with `PATH=/usr/bin:/bin` it took Debian's Python 3.11.2
+/// standard library for our 3.11.7 libpython, and numpy failed to import
+/// ("PyCapsule_Import could not import module datetime").
+fn set_home() {
+    // SAFETY: a read-only query, allowed before initialisation.
+    if unsafe { pyo3::ffi::Py_IsInitialized() } != 0 || std::env::var_os("PYTHONHOME").is_some() {
+        return;
+    }
+    let Ok(home) = std::ffi::CString::new(env!("SEGDOOM_PYTHON_BASE")) else { return };
+    // SAFETY: both calls are made before the interpreter starts, as the
+    // embedding API requires (`init` runs once, before any `attach`). The
+    // decoded string is never freed: Python keeps the pointer for the
+    // process's life.
+    unsafe {
+        let wide = pyo3::ffi::Py_DecodeLocale(home.as_ptr(), std::ptr::null_mut());
+        if !wide.is_null() {
+            #[allow(deprecated)] // PyConfig.home replaces it from 3.11; pyo3 initialises without a PyConfig.
+            pyo3::ffi::Py_SetPythonHome(wide);
+        }
+    }
 }
 
 /// Gives the calling thread one Python thread state for the rest of its life.

@@ -249,6 +249,27 @@ fn maps_by_name_reach_the_game_and_typos_list_the_names() {
     assert!(!out.status.success() && text(&out).contains("plays no ViZDoom"), "{}", text(&out));
 }
 
+/// With only the system directories on PATH (where Debian's own Python 3.11
+/// lives) the embedded interpreter still loads its own standard library:
+/// numpy imported and the game ran (it failed on Debian's `datetime` once).
+#[test]
+fn a_system_python_on_path_does_not_leak_in() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let config = dir.path().join("short.toml");
+    let body = "run = \"path\"\n[actor]\nenvs = 1\n[actor.env]\nkind = \"doom\"\nrepresentation = \"ss\"\n\
+                [actor.env.game]\nwad = \"maps:bots_deathmatch_map1.wad\"\nbots_cfg = \"maps:bots.cfg\"\n\
+                episode_timeout = 100\n";
+    std::fs::write(&config, body).expect("write");
+    let out = Command::new(env!("CARGO_BIN_EXE_segdoom"))
+        .env_clear()
+        .env("PATH", "/usr/bin:/bin")
+        .args(["eval", "--config", config.to_str().expect("utf8"), "--random", "--episodes", "1", "--json"])
+        .current_dir(dir.path())
+        .output()
+        .expect("run");
+    assert!(out.status.success(), "{}", text(&out));
+}
+
 /// `segdoom eval --bots-only`: the thesis' bot-only protocol really plays 9
 /// bots around an observer that neither scores nor dies (without
 /// `bot_observer 1` it died 1 to 3 times per 2,000 tics here), and the CSV's
