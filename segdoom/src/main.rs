@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 mod codec_cmd;
 mod import_cmd;
 mod log_cmd;
+mod report_cmd;
 mod roles_cmd;
 mod segmenter_cmd;
 mod train_cmd;
@@ -88,6 +89,12 @@ enum Command {
     /// thesis' published ones) into a run `segdoom eval --checkpoint RUN` plays.
     #[command(subcommand)]
     Import(import_cmd::ImportCommand),
+    /// The thesis' tables and figures from a pipeline directory
+    /// (`scripts/reproduce --out DIR` fills it): tables/{frags,weapons,miou,
+    /// memory}.{md,csv} with the thesis' numbers beside ours,
+    /// figures/box-map{1,2,3}.png and figures/heatmaps.png, and a README.md
+    /// index naming every cell whose input is missing.
+    Report(report_cmd::ReportArgs),
 }
 
 /// `segdoom certs` arguments.
@@ -162,6 +169,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(args) => log_cmd::replay(args),
         Command::Segmenter(c) => segmenter_cmd::segmenter(c),
         Command::Import(c) => import_cmd::import(c),
+        Command::Report(args) => report_cmd::report(args),
         Command::Bench(BenchCommand::Actor(args)) => bench::actor::actor(args),
         Command::Bench(BenchCommand::Learner(args)) => bench::learner::learner(args),
         Command::Bench(BenchCommand::Train(args)) => bench::train::train(args),
