@@ -463,6 +463,51 @@ fn viewer_images(
     out
 }
 
+/// Writes every `every`-th capture frame of `logs` that has RGB and a mask
+/// into one MCAP file at `out` (a segmentation dataset, `sources` named in
+/// its metadata); returns (frames kept, frames with both).
+pub fn dataset(logs: &[crate::read::LogFile], sources: &[PathBuf], every: u64, out: &Path) -> Result<(u64, u64)> {
+    let every = every.max(1);
+    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut metadata = BTreeMap::new();
+    metadata.insert("dataset".into(), "segmentation: CaptureFrame rgb + ss (ground truth)".into());
+    metadata.insert("sources".into(), sources.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(","));
+    let options = WriterOptions { images: Images::None, rotate_bytes: None, metadata, ..WriterOptions::default() };
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |e: std::io::Error| Error::Io { path, message: e.to_string() }
+    };
+    // Written beside `out`, renamed into place whole.
+    let tmp = tempfile::tempdir_in(dir).map_err(io(dir))?;
+    let mut writer = LogWriter::create(tmp.path(), "dataset", options)?;
+    let (mut kept, mut seen) = (0u64, 0u64);
+    for l in logs {
+        for m in l.of_type("segdoom.v1.CaptureFrame") {
+            let f = m.decode::<CaptureFrame>()?;
+            if f.rgb.is_none() || f.ss.is_none() {
+                continue;
+            }
+            seen += 1;
+            if (seen - 1) % every == 0 {
+                writer.write(&m.topic, m.log_time, &m.data)?;
+                kept += 1;
+            }
+        }
+    }
+    if kept == 0 {
+        return Err(Error::Io {
+            path: out.to_path_buf(),
+            message: "no capture frames with RGB and masks in the recording".into(),
+        });
+    }
+    let stats = writer.finish()?;
+    let Some(written) = stats.files.first() else {
+        return Err(Error::Io { path: out.to_path_buf(), message: "no file written".into() });
+    };
+    std::fs::rename(written, out).map_err(io(out))?;
+    Ok((kept, seen))
+}
+
 #[cfg(test)]
 mod tests {
     use segdoom_codec::{ImageCodec, MaskCodec, MaskShape, encode_image, encode_mask};
@@ -529,49 +574,4 @@ mod tests {
         assert_eq!(stats.files.len(), 2);
         assert!(LogFile::open(&stats.files[1]).unwrap().truncated.is_none(), "a finished file is whole");
     }
-}
-
-/// Writes every `every`-th capture frame of `logs` that has RGB and a mask
-/// into one MCAP file at `out` (a segmentation dataset, `sources` named in
-/// its metadata); returns (frames kept, frames with both).
-pub fn dataset(logs: &[crate::read::LogFile], sources: &[PathBuf], every: u64, out: &Path) -> Result<(u64, u64)> {
-    let every = every.max(1);
-    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let mut metadata = BTreeMap::new();
-    metadata.insert("dataset".into(), "segmentation: CaptureFrame rgb + ss (ground truth)".into());
-    metadata.insert("sources".into(), sources.iter().map(|f| f.display().to_string()).collect::<Vec<_>>().join(","));
-    let options = WriterOptions { images: Images::None, rotate_bytes: None, metadata, ..WriterOptions::default() };
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |e: std::io::Error| Error::Io { path, message: e.to_string() }
-    };
-    // Written beside `out`, renamed into place whole.
-    let tmp = tempfile::tempdir_in(dir).map_err(io(dir))?;
-    let mut writer = LogWriter::create(tmp.path(), "dataset", options)?;
-    let (mut kept, mut seen) = (0u64, 0u64);
-    for l in logs {
-        for m in l.of_type("segdoom.v1.CaptureFrame") {
-            let f = m.decode::<CaptureFrame>()?;
-            if f.rgb.is_none() || f.ss.is_none() {
-                continue;
-            }
-            seen += 1;
-            if (seen - 1) % every == 0 {
-                writer.write(&m.topic, m.log_time, &m.data)?;
-                kept += 1;
-            }
-        }
-    }
-    if kept == 0 {
-        return Err(Error::Io {
-            path: out.to_path_buf(),
-            message: "no capture frames with RGB and masks in the recording".into(),
-        });
-    }
-    let stats = writer.finish()?;
-    let Some(written) = stats.files.first() else {
-        return Err(Error::Io { path: out.to_path_buf(), message: "no file written".into() });
-    };
-    std::fs::rename(written, out).map_err(io(out))?;
-    Ok((kept, seen))
 }

@@ -5,6 +5,8 @@
 //! leave every table and figure with the rows the thesis' tables have, so
 //! the pipeline never rots. The numbers are tiny; their presence is the test.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
