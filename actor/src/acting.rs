@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use segdoom_policy::obs::preprocess;
-use segdoom_policy::{NetworkSpec, Policy, Representation, SplitMix64};
+use segdoom_policy::{LstmState, NetworkSpec, Policy, Representation, SplitMix64};
 use segdoom_proto::v1::PolicyWeights;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -33,6 +33,17 @@ pub struct Choice {
     pub log_prob: f32,
     /// The policy's value estimate of the observation.
     pub value: f32,
+}
+
+/// One environment's LSTM state as host rows: `h` and `c`, `lstm_hidden`
+/// floats each (what a `RolloutChunk`'s `EnvSteps.lstm_hidden` /
+/// `lstm_cell` carry).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LstmRows {
+    /// The hidden state.
+    pub h: Vec<f32>,
+    /// The cell state.
+    pub c: Vec<f32>,
 }
 
 /// Why a `PolicyWeights` was not applied.
@@ -116,6 +127,12 @@ pub enum Acting {
         seed: u64,
         /// The generators, by env index.
         rngs: Vec<SplitMix64>,
+        /// A recurrent network's LSTM state of each env after its last
+        /// step, by env index (zero until its first step). Kept as it is
+        /// across episodes and new weights (as sb3-contrib's
+        /// `_last_lstm_states`): an episode start resets it inside the
+        /// forward pass of that step, not here.
+        lstm: Vec<LstmRows>,
         /// When weights within the jump bounds last arrived (taken or
         /// not): see [`LINEAGE_SILENCE`].
         heard: Instant,
@@ -145,6 +162,7 @@ impl Acting {
                     deterministic,
                     seed,
                     rngs: Vec::new(),
+                    lstm: Vec::new(),
                     heard: Instant::now(),
                 }
             }
@@ -194,10 +212,19 @@ impl Acting {
     }
 
     /// Chooses one action per observation, in one batch; `envs[i]` is the
-    /// environment of `obs[i]`.
-    pub fn act(&mut self, envs: &[usize], obs: &[&EnvObs]) -> Result<Vec<Choice>> {
-        if envs.len() != obs.len() {
-            return Err(Error::Config(format!("{} env indices for {} observations", envs.len(), obs.len())));
+    /// environment of `obs[i]`, `starts[i]` whether `obs[i]` begins an
+    /// episode (the first observation after a reset or an engine restart).
+    /// A recurrent network acts from each env's LSTM state (zeroed inside
+    /// the step where `starts[i]`) and keeps the state after the step; a
+    /// feed-forward one ignores `starts`.
+    pub fn act(&mut self, envs: &[usize], obs: &[&EnvObs], starts: &[bool]) -> Result<Vec<Choice>> {
+        if envs.len() != obs.len() || starts.len() != obs.len() {
+            return Err(Error::Config(format!(
+                "{} env indices and {} episode starts for {} observations",
+                envs.len(),
+                starts.len(),
+                obs.len()
+            )));
         }
         match self {
             Self::Random { rng, num_actions } => {
@@ -207,9 +234,15 @@ impl Acting {
                     .map(|_| Choice { action: (rng.next_u64() % *num_actions as u64) as usize, log_prob, value: 0.0 })
                     .collect())
             }
-            Self::Network { policy, deterministic, seed, rngs, .. } => {
+            Self::Network { policy, deterministic, seed, rngs, lstm, .. } => {
                 let x = Self::batch(policy, obs)?;
-                let out = tch::no_grad(|| policy.forward_t(&x, false));
+                let out = if policy.is_recurrent() {
+                    let (out, next) = Self::recurrent_step(policy, lstm, envs, &x, starts)?;
+                    Self::store_states(policy, lstm, envs, &next)?;
+                    out
+                } else {
+                    tch::no_grad(|| policy.forward_t(&x, false))
+                };
                 let cpu =
                     |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1));
                 let log_p = cpu(out.logits.log_softmax(-1, Kind::Float)).map_err(tch_err)?;
@@ -229,7 +262,66 @@ impl Acting {
         }
     }
 
-    /// The value estimates of observations (0 for the random policy).
+    /// One batched recurrent step of `envs` from their stored states:
+    /// the outputs and the states after it (nothing stored).
+    fn recurrent_step(
+        policy: &Policy,
+        lstm: &mut Vec<LstmRows>,
+        envs: &[usize],
+        x: &Tensor,
+        starts: &[bool],
+    ) -> Result<(segdoom_policy::PolicyOutput, LstmState)> {
+        let hidden = policy.spec().lstm_hidden as usize;
+        let (mut h, mut c) = (Vec::with_capacity(envs.len() * hidden), Vec::with_capacity(envs.len() * hidden));
+        for &env in envs {
+            let rows = Self::rows_of(lstm, env, hidden);
+            h.extend_from_slice(&rows.h);
+            c.extend_from_slice(&rows.c);
+        }
+        let state = LstmState::from_rows(&h, &c, hidden, policy.device()).map_err(policy_err)?;
+        let flags: Vec<f32> = starts.iter().map(|&s| if s { 1.0 } else { 0.0 }).collect();
+        let starts = Tensor::from_slice(&flags).to_device(policy.device());
+        Ok(tch::no_grad(|| policy.forward_seq_t(x, envs.len() as i64, &state, &starts, false)))
+    }
+
+    /// Env `env`'s stored state, zeros for an env not seen yet (grown so).
+    fn rows_of(lstm: &mut Vec<LstmRows>, env: usize, hidden: usize) -> &LstmRows {
+        while lstm.len() <= env {
+            lstm.push(LstmRows { h: vec![0.0; hidden], c: vec![0.0; hidden] });
+        }
+        &lstm[env]
+    }
+
+    fn store_states(policy: &Policy, lstm: &mut [LstmRows], envs: &[usize], next: &LstmState) -> Result<()> {
+        let hidden = policy.spec().lstm_hidden as usize;
+        let (h, c) = next.to_rows().map_err(policy_err)?;
+        for ((&env, h), c) in envs.iter().zip(h.chunks_exact(hidden)).zip(c.chunks_exact(hidden)) {
+            lstm[env] = LstmRows { h: h.to_vec(), c: c.to_vec() };
+        }
+        Ok(())
+    }
+
+    /// Whether the acting network is recurrent (keeps LSTM states).
+    pub fn is_recurrent(&self) -> bool {
+        matches!(self, Self::Network { policy, .. } if policy.is_recurrent())
+    }
+
+    /// A recurrent network's LSTM state of `env` after its last step (as
+    /// stored, not reset by an episode start that follows; zeros before its
+    /// first step); None for a feed-forward or random policy.
+    pub fn lstm_state(&self, env: usize) -> Option<LstmRows> {
+        match self {
+            Self::Network { policy, lstm, .. } if policy.is_recurrent() => {
+                let hidden = policy.spec().lstm_hidden as usize;
+                Some(lstm.get(env).cloned().unwrap_or_else(|| LstmRows { h: vec![0.0; hidden], c: vec![0.0; hidden] }))
+            }
+            _ => None,
+        }
+    }
+
+    /// The value estimates of observations (0 for the random policy); a
+    /// recurrent network starts each from the zero state. Use
+    /// [`Self::values_at`] for an env's next or final observation.
     pub fn values(&self, obs: &[&EnvObs]) -> Result<Vec<f32>> {
         match self {
             Self::Random { .. } => Ok(vec![0.0; obs.len()]),
@@ -241,6 +333,31 @@ impl Acting {
                 let v = tch::no_grad(|| policy.forward_t(&x, false).values);
                 Vec::<f32>::try_from(v.to_device(Device::Cpu)).map_err(tch_err)
             }
+        }
+    }
+
+    /// The value estimates of `obs[i]` seen by env `envs[i]` after its last
+    /// step: a recurrent network reads it from the env's stored state (zeroed
+    /// where `starts[i]`), without storing the state after it. A truncated
+    /// episode's final observation: `starts[i] = false` (sb3-contrib's
+    /// terminal value); the observation a rollout stops at: its own episode
+    /// start. Feed-forward and random policies: [`Self::values`].
+    pub fn values_at(&mut self, envs: &[usize], obs: &[&EnvObs], starts: &[bool]) -> Result<Vec<f32>> {
+        if envs.len() != obs.len() || starts.len() != obs.len() {
+            return Err(Error::Config(format!(
+                "{} env indices and {} episode starts for {} observations",
+                envs.len(),
+                starts.len(),
+                obs.len()
+            )));
+        }
+        match self {
+            Self::Network { policy, lstm, .. } if policy.is_recurrent() && !obs.is_empty() => {
+                let x = Self::batch(policy, obs)?;
+                let (out, _) = Self::recurrent_step(policy, lstm, envs, &x, starts)?;
+                Vec::<f32>::try_from(out.values.to_kind(Kind::Float).to_device(Device::Cpu)).map_err(tch_err)
+            }
+            _ => self.values(obs),
         }
     }
 
@@ -393,21 +510,97 @@ mod tests {
     }
 
     #[test]
+    fn recurrent_acting_carries_each_envs_lstm_state() {
+        let spec = NetworkSpec::mlp(4, 3).with_lstm(8);
+        let mut acting = Acting::new(PolicyKind::Network, &spec, "cpu", 7, false).unwrap();
+        assert!(acting.is_recurrent());
+        assert_eq!(acting.lstm_state(5), Some(LstmRows { h: vec![0.0; 8], c: vec![0.0; 8] }), "zero at first");
+        // The same seeded network stepped by hand, one env at a time.
+        let policy = Policy::new(spec.clone(), Device::Cpu, 7).unwrap();
+        let mut by_hand: Vec<LstmState> = (0..2).map(|_| LstmState::zeros(1, 8, Device::Cpu)).collect();
+        let obs = |env: usize, t: usize| EnvObs {
+            vector: (0..4).map(|k| ((env * 7 + t * 3 + k) as f32 * 0.37).sin()).collect(),
+            ..EnvObs::default()
+        };
+        let rows = |s: &LstmState| {
+            let (h, c) = s.to_rows().unwrap();
+            LstmRows { h, c }
+        };
+        // (ready envs, episode starts): env 1 starts an episode at step 3,
+        // and acts alone at step 4.
+        let plan: [(&[usize], &[bool]); 6] = [
+            (&[0, 1], &[true, true]),
+            (&[0, 1], &[false, false]),
+            (&[0, 1], &[false, false]),
+            (&[0, 1], &[false, true]),
+            (&[1], &[false]),
+            (&[0, 1], &[false, false]),
+        ];
+        for (t, (envs, starts)) in plan.into_iter().enumerate() {
+            let o: Vec<EnvObs> = envs.iter().map(|&e| obs(e, t)).collect();
+            let refs: Vec<&EnvObs> = o.iter().collect();
+            let choices = acting.act(envs, &refs, starts).unwrap();
+            for (k, &env) in envs.iter().enumerate() {
+                let x = Tensor::from_slice(&o[k].vector).view([1, 4]);
+                let flag = Tensor::from_slice(&[if starts[k] { 1.0f32 } else { 0.0 }]);
+                let (out, next) = tch::no_grad(|| policy.forward_seq_t(&x, 1, &by_hand[env], &flag, false));
+                let log_p = Vec::<f32>::try_from(out.logits.log_softmax(-1, Kind::Float).flatten(0, -1)).unwrap();
+                let value = f32::try_from(out.values.flatten(0, -1).get(0)).unwrap();
+                let c = choices[k];
+                assert!((c.log_prob - log_p[c.action]).abs() < 1e-5, "step {t} env {env}: {c:?} vs {log_p:?}");
+                assert!((c.value - value).abs() < 1e-5, "step {t} env {env}");
+                by_hand[env] = next;
+                let (got, want) = (acting.lstm_state(env).unwrap(), rows(&by_hand[env]));
+                for (a, b) in got.h.iter().chain(&got.c).zip(want.h.iter().chain(&want.c)) {
+                    assert!((a - b).abs() < 1e-5, "step {t} env {env}: state {got:?} vs {want:?}");
+                }
+            }
+            if t == 3 {
+                // Env 1's first step of an episode equals a fresh start;
+                // env 0 kept its memory.
+                let fresh = tch::no_grad(|| policy.forward_t(&Tensor::from_slice(&o[1].vector).view([1, 4]), false));
+                assert!((choices[1].value - f32::try_from(fresh.values.get(0)).unwrap()).abs() < 1e-5);
+                let fresh0 = tch::no_grad(|| policy.forward_t(&Tensor::from_slice(&o[0].vector).view([1, 4]), false));
+                assert!((choices[0].value - f32::try_from(fresh0.values.get(0)).unwrap()).abs() > 1e-6);
+            }
+        }
+        // Values from an env's state leave it as it was.
+        let before = acting.lstm_state(0).unwrap();
+        let next = obs(0, 9);
+        let x = Tensor::from_slice(&next.vector).view([1, 4]);
+        for start in [false, true] {
+            let flag = Tensor::from_slice(&[if start { 1.0f32 } else { 0.0 }]);
+            let want = tch::no_grad(|| policy.forward_seq_t(&x, 1, &by_hand[0], &flag, false).0.values);
+            let got = acting.values_at(&[0], &[&next], &[start]).unwrap();
+            assert!((got[0] - f32::try_from(want.get(0)).unwrap()).abs() < 1e-5, "start {start}");
+        }
+        assert_eq!(acting.lstm_state(0).unwrap(), before);
+        // New weights keep the states (sb3-contrib keeps _last_lstm_states).
+        let trained = Policy::new(spec.clone(), Device::Cpu, 99).unwrap();
+        assert_eq!(acting.apply("r", &weights("r", 1, &trained)), Ok(1));
+        assert_eq!(acting.lstm_state(0).unwrap(), before);
+        // A feed-forward policy has no state.
+        let ff = Acting::new(PolicyKind::Network, &NetworkSpec::mlp(4, 3), "cpu", 7, false).unwrap();
+        assert!(!ff.is_recurrent() && ff.lstm_state(0).is_none());
+        assert!(acting.act(&[0], &[&next], &[]).is_err(), "one start flag per observation");
+    }
+
+    #[test]
     fn batched_choices_and_the_random_policy() {
         let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 40);
         let mut acting = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
         let obs: Vec<EnvObs> = (0..3).map(|i| EnvObs { input: vec![i as u8; 36 * 40], ..EnvObs::default() }).collect();
         let refs: Vec<&EnvObs> = obs.iter().collect();
-        let choices = acting.act(&[0, 1, 2], &refs).unwrap();
+        let choices = acting.act(&[0, 1, 2], &refs, &[false; 3]).unwrap();
         assert_eq!(choices.len(), 3);
         assert!(choices.iter().all(|c| c.action < 18 && c.log_prob < 0.0 && c.log_prob > -10.0));
         let bad = EnvObs { input: vec![0; 10], ..EnvObs::default() };
-        assert!(acting.act(&[0], &[&bad]).is_err(), "a wrong-sized observation is an error");
+        assert!(acting.act(&[0], &[&bad], &[false]).is_err(), "a wrong-sized observation is an error");
         // An env samples the same actions whoever shares its batch.
         let mut a = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
         let mut b = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
-        let alone: Vec<usize> = (0..20).map(|_| a.act(&[1], &refs[1..2]).unwrap()[0].action).collect();
-        let shared: Vec<usize> = (0..20).map(|_| b.act(&[0, 1], &refs[..2]).unwrap()[1].action).collect();
+        let alone: Vec<usize> = (0..20).map(|_| a.act(&[1], &refs[1..2], &[false]).unwrap()[0].action).collect();
+        let shared: Vec<usize> = (0..20).map(|_| b.act(&[0, 1], &refs[..2], &[false; 2]).unwrap()[1].action).collect();
         assert_eq!(alone, shared);
         // Sampling follows the probabilities: 0.1 / 0.9.
         let mut rng = SplitMix64(5);
@@ -416,7 +609,7 @@ mod tests {
         let mut random = Acting::new(PolicyKind::Random, &spec, "cpu", 3, false).unwrap();
         let mut seen = [false; 18];
         for _ in 0..200 {
-            let c = random.act(&[0, 1, 2], &refs).unwrap();
+            let c = random.act(&[0, 1, 2], &refs, &[true; 3]).unwrap();
             for c in c {
                 seen[c.action] = true;
                 assert!((c.log_prob - (1.0f32 / 18.0).ln()).abs() < 1e-6);

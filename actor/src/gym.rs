@@ -29,12 +29,18 @@ pub struct GymConfig {
     /// default: the environment's own limit).
     #[serde(default)]
     pub max_episode_steps: Option<u32>,
+    /// Vector observations: keep only these positions of the flattened
+    /// observation, in this order (every observation, final ones included;
+    /// the network's `obs_dim` follows). CartPole without its velocities:
+    /// `[0, 2]` (cart position and pole angle). Default: all.
+    #[serde(default)]
+    pub obs_indices: Option<Vec<u32>>,
 }
 
 impl GymConfig {
     /// A config for `id` with the defaults.
     pub fn new(id: impl Into<String>) -> Self {
-        Self { id: id.into(), obs_key: None, imports: Vec::new(), max_episode_steps: None }
+        Self { id: id.into(), obs_key: None, imports: Vec::new(), max_episode_steps: None, obs_indices: None }
     }
 }
 
@@ -90,6 +96,8 @@ pub struct GymEnv {
     id: String,
     obs_key: Option<String>,
     kind: ObsKind,
+    /// `obs_indices`, checked against the space (vectors only).
+    keep: Option<Vec<usize>>,
     num_actions: usize,
 }
 
@@ -156,8 +164,21 @@ impl GymEnv {
             };
             Ok(Ok((env.unbind(), n, obs_key, kind)))
         })?;
-        let (env, num_actions, obs_key, kind) = made.map_err(Error::Config)?;
-        Ok(Self { env, id: id.to_string(), obs_key, kind, num_actions })
+        let (env, num_actions, obs_key, mut kind) = made.map_err(Error::Config)?;
+        let keep = match (&config.obs_indices, kind) {
+            (None, _) => None,
+            (Some(indices), ObsKind::Vector(n)) => {
+                let keep = check_indices(id, indices, n).map_err(Error::Config)?;
+                kind = ObsKind::Vector(keep.len());
+                Some(keep)
+            }
+            (Some(_), ObsKind::Image { .. }) => {
+                return Err(Error::Config(format!(
+                    "{id}: obs_indices selects values of vector observations; this one is an RGB image"
+                )));
+            }
+        };
+        Ok(Self { env, id: id.to_string(), obs_key, kind, keep, num_actions })
     }
 
     /// The environment id.
@@ -196,6 +217,12 @@ impl GymEnv {
                     .call_method0("ravel")?
                     .call_method0("tolist")?
                     .extract()?;
+                let v = match &self.keep {
+                    Some(keep) => {
+                        keep.iter().map(|&i| v.get(i).copied()).collect::<Option<Vec<f32>>>().unwrap_or_default()
+                    }
+                    None => v,
+                };
                 check_len(&self.id, v.len(), n)?;
                 Ok(GymObs::Vector(v))
             }
@@ -235,6 +262,28 @@ impl GymEnv {
             })
         })?)
     }
+}
+
+/// `obs_indices` against a vector of `n` values: each in range, none twice.
+fn check_indices(id: &str, indices: &[u32], n: usize) -> std::result::Result<Vec<usize>, String> {
+    if indices.is_empty() {
+        return Err(format!("{id}: obs_indices is empty: list the positions to keep, or leave it out for all {n}"));
+    }
+    let mut keep: Vec<usize> = Vec::with_capacity(indices.len());
+    for &i in indices {
+        let i = i as usize;
+        if i >= n {
+            return Err(format!(
+                "{id}: obs_indices has {i}, but observations have {n} values (indices 0 to {})",
+                n.saturating_sub(1)
+            ));
+        }
+        if keep.contains(&i) {
+            return Err(format!("{id}: obs_indices lists {i} twice"));
+        }
+        keep.push(i);
+    }
+    Ok(keep)
 }
 
 fn check_len(id: &str, got: usize, want: usize) -> PyResult<()> {

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
-use crate::acting::{Acting, Choice, PolicyKind};
+use crate::acting::{Acting, Choice, LstmRows, PolicyKind};
 use crate::env::{EnvConfig, EnvObs, EpisodeStats};
 use crate::segment::{SegmentClient, SsSource};
 use crate::vec_env::{Outcome, VecEnv};
@@ -79,6 +79,11 @@ pub struct ActorConfig {
     /// `segdoom/<run>/capture/<id>` (RGB, ground-truth mask, action, reward,
     /// game variables) for episode logs (`segdoom recorder`); ViZDoom only.
     pub capture: bool,
+    /// Recurrent PPO: an LSTM of this many units between the features and
+    /// the policy and value heads, as sb3-contrib's `RecurrentPPO` with
+    /// `shared_lstm = True` (one layer, shared by actor and critic; the
+    /// thesis' RPPO agents: 64). 0: the feed-forward network.
+    pub lstm_hidden: u32,
     /// The environment.
     pub env: EnvConfig,
 }
@@ -102,6 +107,7 @@ impl Default for ActorConfig {
             step_timeout_s: 60.0,
             stats_interval_s: 5.0,
             capture: false,
+            lstm_hidden: 0,
             env: EnvConfig::default(),
         }
     }
@@ -129,6 +135,16 @@ impl Validate for ActorConfig {
         if !self.stats_interval_s.is_finite() || self.stats_interval_s <= 0.0 {
             return Err(ConfigValue { field: "stats_interval_s", message: "must be positive".into() });
         }
+        if self.lstm_hidden > segdoom_policy::spec::MAX_LSTM_HIDDEN {
+            return Err(ConfigValue {
+                field: "lstm_hidden",
+                message: format!(
+                    "{}: use at most {} (thesis RPPO: 64; 0 for the feed-forward network)",
+                    self.lstm_hidden,
+                    segdoom_policy::spec::MAX_LSTM_HIDDEN
+                ),
+            });
+        }
         if self.capture && !matches!(self.env, EnvConfig::Doom(_)) {
             return Err(ConfigValue {
                 field: "capture",
@@ -140,6 +156,12 @@ impl Validate for ActorConfig {
 }
 
 impl ActorConfig {
+    /// The network of this run: the environment's, with `lstm_hidden`'s
+    /// LSTM. Every role (learner, actors, evaluation) builds it from here.
+    pub fn spec(&self) -> Result<segdoom_policy::NetworkSpec> {
+        Ok(self.env.spec()?.with_lstm(self.lstm_hidden))
+    }
+
     /// The id this actor uses in its keys.
     pub fn component_id(&self) -> Result<ComponentId> {
         match &self.id {
@@ -210,8 +232,14 @@ struct EnvState {
     acted: Option<(EnvObs, Choice, (u64, u64))>,
     /// When the step in flight was handed over (None once given up on).
     dispatched: Option<Instant>,
+    /// A recurrent policy's LSTM state before the step in flight (as the
+    /// acting policy stored it: not reset by that step's episode start).
+    acted_state: Option<LstmRows>,
     /// Steps not yet published.
     pending: Vec<Step>,
+    /// A recurrent policy's LSTM state before the first of `pending` (what
+    /// the chunk's `EnvSteps.lstm_hidden` / `lstm_cell` carry).
+    pending_state: Option<LstmRows>,
     /// The next step starts a trajectory.
     episode_start: bool,
     /// Index of the running episode.
@@ -307,7 +335,13 @@ pub fn run(
         }
     }
     let (envs, first) = VecEnv::start(&env, config.envs as usize, config.seed, config.max_restarts)?;
-    let acting = Acting::new(config.policy, envs.spec(), &config.device, config.seed, config.deterministic)?;
+    let acting = Acting::new(
+        config.policy,
+        &envs.spec().clone().with_lstm(config.lstm_hidden),
+        &config.device,
+        config.seed,
+        config.deterministic,
+    )?;
     if config.policy == PolicyKind::Network {
         tracing::info!(
             seed = config.seed,
@@ -329,7 +363,9 @@ pub fn run(
             obs,
             acted: None,
             dispatched: None,
+            acted_state: None,
             pending: Vec::new(),
+            pending_state: None,
             episode_start: true,
             episode: 0,
             episode_steps: 0,
@@ -470,10 +506,14 @@ impl ActorLoop<'_> {
     fn act(&mut self, ready: &[usize]) -> Result<()> {
         let at = self.acting.at();
         let refs: Vec<&EnvObs> = ready.iter().map(|&i| &self.states[i].obs).collect();
-        let choices = self.acting.act(ready, &refs)?;
-        for (&i, choice) in ready.iter().zip(choices) {
+        let starts: Vec<bool> = ready.iter().map(|&i| self.states[i].episode_start).collect();
+        // A recurrent policy's states before this step (None feed-forward).
+        let before: Vec<Option<LstmRows>> = ready.iter().map(|&i| self.acting.lstm_state(i)).collect();
+        let choices = self.acting.act(ready, &refs, &starts)?;
+        for ((&i, choice), before) in ready.iter().zip(choices).zip(before) {
             self.envs.dispatch(i, choice.action)?;
             self.states[i].dispatched = Some(Instant::now());
+            self.states[i].acted_state = before;
             let obs = std::mem::take(&mut self.states[i].obs);
             self.states[i].acted = Some((obs, choice, at));
         }
@@ -496,6 +536,7 @@ impl ActorLoop<'_> {
         let Some((acted_on, choice, (_, version))) = state.acted.take() else {
             return Err(Error::Config(format!("environment {i} answered without an action")));
         };
+        let acted_state = state.acted_state.take();
         state.steps += 1;
         match outcome {
             Outcome::Stepped(s) => {
@@ -504,7 +545,10 @@ impl ActorLoop<'_> {
                 // Without a final observation, bootstrap from the last one's value.
                 let mut bootstrap_value = if s.truncated { choice.value } else { 0.0 };
                 if let Some(f) = s.final_obs.filter(|_| s.truncated) {
-                    bootstrap_value = self.acting.values(&[&f])?.first().copied().unwrap_or(choice.value);
+                    // A recurrent policy: from the state after this step,
+                    // not reset (sb3-contrib's terminal_lstm_state).
+                    bootstrap_value =
+                        self.acting.values_at(&[i], &[&f], &[false])?.first().copied().unwrap_or(choice.value);
                 }
                 let state = &mut self.states[i];
                 let episode_start = std::mem::take(&mut state.episode_start);
@@ -519,6 +563,9 @@ impl ActorLoop<'_> {
                     publisher.put(frame.encode_to_vec()).wait().map_err(bus_err)?;
                 }
                 state.episode_steps += 1;
+                if state.pending.is_empty() {
+                    state.pending_state = acted_state;
+                }
                 state.pending.push(Step {
                     frames: acted_on.frames,
                     vector_obs: acted_on.vector,
@@ -598,22 +645,38 @@ impl ActorLoop<'_> {
     /// Publishes every environment's unpublished steps as one chunk.
     fn publish_chunk(&mut self, rollout_end: bool) -> Result<()> {
         // The value after each env's last step: known for envs in flight (it
-        // was computed to act), computed now for the others.
+        // was computed to act), computed now for the others (a recurrent
+        // policy's from the env's state after its last step, reset if the
+        // observation begins an episode).
         let idle: Vec<usize> = (0..self.states.len()).filter(|&i| self.states[i].acted.is_none()).collect();
         let refs: Vec<&EnvObs> = idle.iter().map(|&i| &self.states[i].obs).collect();
-        let idle_values = self.acting.values(&refs)?;
+        let starts: Vec<bool> = idle.iter().map(|&i| self.states[i].episode_start).collect();
+        let idle_values = self.acting.values_at(&idle, &refs, &starts)?;
         let mut envs = Vec::with_capacity(self.states.len());
         for (i, state) in self.states.iter_mut().enumerate() {
             let (last, last_value) = match &state.acted {
                 Some((obs, choice, _)) => (obs, choice.value),
                 None => (&state.obs, idle.iter().position(|&j| j == i).map_or(0.0, |k| idle_values[k])),
             };
+            // The state before the env's first step here: before its first
+            // pending step, else before the step it will send next (in flight
+            // or not yet taken). Feed-forward: none.
+            let start = if !state.pending.is_empty() {
+                state.pending_state.take()
+            } else if state.acted.is_some() {
+                state.acted_state.clone()
+            } else {
+                self.acting.lstm_state(i)
+            };
+            let LstmRows { h: lstm_hidden, c: lstm_cell } = start.unwrap_or_default();
             envs.push(EnvSteps {
                 env_index: i as u32,
                 steps: std::mem::take(&mut state.pending),
                 last_value,
                 last_frames: last.frames.clone(),
                 last_vector_obs: last.vector.clone(),
+                lstm_hidden,
+                lstm_cell,
             });
         }
         let chunk = RolloutChunk {
@@ -752,6 +815,69 @@ mod tests {
     use segdoom_common::config::parse_toml;
     use std::path::Path;
 
+    /// The bytes a recurrent run's LSTM state adds to the wire: per env
+    /// and chunk, h and c as packed floats. Prints bytes per step for a
+    /// CartPole chunk (cartpole-novel: 8 envs x 32 steps, 2 values) and a
+    /// thesis-sized SS chunk (rppo-ss: 4 envs x 256 steps; the frame a
+    /// stand-in of a typical ~330 B SS step's size).
+    #[test]
+    fn lstm_state_wire_bytes() {
+        use segdoom_proto::v1::{Codec, EncodedFrame};
+        let chunk = |envs: u32, steps: usize, step: &Step, hidden: usize| RolloutChunk {
+            actor_id: "actor-host-1a2b".into(),
+            run_id: "rppo-ss".into(),
+            sequence: 1234,
+            policy_version: 77,
+            envs: (0..envs)
+                .map(|i| EnvSteps {
+                    env_index: i,
+                    steps: vec![step.clone(); steps],
+                    last_value: 0.3,
+                    last_frames: step.frames.clone(),
+                    last_vector_obs: step.vector_obs.clone(),
+                    lstm_hidden: vec![0.123; hidden],
+                    lstm_cell: vec![-0.456; hidden],
+                })
+                .collect(),
+            rollout_end: false,
+            epoch: 1,
+        };
+        let base = Step {
+            action: 3,
+            reward: 0.01,
+            log_prob: -1.9,
+            value: 0.42,
+            policy_version: 77,
+            bootstrap_value: 0.0,
+            ..Step::default()
+        };
+        let cartpole = Step { vector_obs: vec![0.02, -0.03], action: 1, ..base.clone() };
+        let frame = EncodedFrame {
+            codec: Codec::default() as i32,
+            height: 144,
+            width: 256,
+            channels: 1,
+            num_classes: 9,
+            data: vec![7u8; 260].into(),
+        };
+        let ss = Step { frames: vec![frame], game_variables: Some(GameVariables::default()), ..base };
+        for (name, envs, steps, step) in [("cartpole-novel", 8, 32, &cartpole), ("rppo-ss", 4, 256, &ss)] {
+            let n = f64::from(envs) * steps as f64;
+            let without = chunk(envs, steps, step, 0).encoded_len() as f64;
+            let with = chunk(envs, steps, step, 64).encoded_len() as f64;
+            // Two packed fields of 64 floats: tag, 2-byte length, 256 bytes.
+            assert_eq!(with - without, f64::from(envs) * 2.0 * (1.0 + 2.0 + 256.0), "{name}");
+            println!(
+                "{name}: {envs} envs x {steps} steps, LSTM 64: {:.1} B/step without the state, {:.1} with \
+                 (+{:.2} B/step, +{:.2}%)",
+                without / n,
+                with / n,
+                (with - without) / n,
+                100.0 * (with - without) / without
+            );
+        }
+    }
+
     #[test]
     fn configs_parse_strictly_with_thesis_defaults() {
         let p = Path::new("actor.toml");
@@ -777,6 +903,11 @@ mod tests {
         );
         assert!(d.reward.thesis_compat);
         let gym = parse_toml::<ActorConfig>(p, "[env]\nkind = \"gym\"\nid = \"CartPole-v1\"").unwrap();
+        assert_eq!(gym.lstm_hidden, 0, "feed-forward by default");
+        let rppo = parse_toml::<ActorConfig>(p, "lstm_hidden = 64\n[env]\nkind = \"doom\"").unwrap();
+        let spec = rppo.spec().unwrap();
+        assert_eq!((spec.lstm_hidden, spec.obs_dim), (64, 0));
+        assert_eq!(spec, rppo.env.spec().unwrap().with_lstm(64));
         assert!(matches!(gym.env, EnvConfig::Gym(ref g) if g.id == "CartPole-v1"));
         assert_eq!(ActorConfig::default().env, EnvConfig::Doom(crate::env::DoomEnvConfig::default()));
         for (bad, names) in [
@@ -788,6 +919,7 @@ mod tests {
             ("[env]\nkind = \"doom\"\nrepresentation = \"vector\"", "image observations"),
             ("[env]\nkind = \"doom\"\n[env.game]\nframe_skip = 0", "frame_skip"),
             ("[env.game]\nmap = \"MAP02\"", "missing field `kind`"),
+            ("lstm_hidden = 5000", "lstm_hidden"),
         ] {
             let err = parse_toml::<ActorConfig>(p, bad).expect_err(bad).to_string();
             assert!(err.contains(names), "{bad:?}: {err}");

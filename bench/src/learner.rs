@@ -55,6 +55,26 @@ pub struct LearnerBenchArgs {
     /// Print JSON instead of tables.
     #[arg(long)]
     json: bool,
+    /// Also time the recurrent update (the thesis SS network with sb3-contrib's
+    /// shared LSTM of 64) against sb3-contrib's `RecurrentPPO.train()` on the
+    /// same samples and splits, side by side.
+    #[arg(long)]
+    recurrent: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct RecurrentRow {
+    representation: &'static str,
+    lstm_hidden: u32,
+    samples: usize,
+    rounds: usize,
+    /// Medians over the rounds.
+    segdoom_samples_per_second: f64,
+    sb3_contrib_samples_per_second: f64,
+    /// Median of each round's ratio to sb3-contrib, and their range.
+    ratio: f64,
+    ratio_range: (f64, f64),
+    decode_fraction: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -283,10 +303,128 @@ fn throughput(
     })
 }
 
+/// Our recurrent update and sb3-contrib's on the same samples: the streams
+/// cut to equal length (sb3-contrib's buffer is `[n_steps, n_envs]`), LSTM
+/// states replayed from the zero state, the same split index per epoch.
+fn recurrent_throughput(
+    name: &'static str,
+    spec: &NetworkSpec,
+    streams: &[Vec<Step>],
+    args: &LearnerBenchArgs,
+) -> anyhow::Result<RecurrentRow> {
+    let n_envs = streams.len().max(1);
+    let per_env = args.samples.div_ceil(n_envs).min(streams.iter().map(Vec::len).min().unwrap_or(0));
+    if per_env == 0 {
+        bail!("no samples for the recurrent update");
+    }
+    let policy = Policy::new(spec.clone(), Device::Cpu, 0)?;
+    let mut r = Rollout::new(spec.clone());
+    for s in streams {
+        r.add_stream(&s[..per_env], 0.0, &mut Carry::default(), 0.99, 0.95)?;
+    }
+    r.replay_states(&|_| Some(&policy), Device::Cpu)?;
+    let n = r.len();
+    let mut rng = SplitMix64(1);
+    let splits: Vec<usize> = (0..args.epochs).map(|_| (rng.next_u64() % n as u64) as usize).collect();
+    let config = PpoConfig { batch_size: args.batch, n_epochs: args.epochs, ..PpoConfig::default() };
+    let timed = || -> anyhow::Result<segdoom_learner::update::UpdateStats> {
+        let p = Policy::new(spec.clone(), Device::Cpu, 0)?;
+        Ok(segdoom_learner::update::update_recurrent(
+            &p,
+            &mut Adam::new(1e-3),
+            &r,
+            &config,
+            0,
+            &splits,
+            Device::Cpu,
+            segdoom_learner::update::Decoding::for_device(Device::Cpu),
+        )?)
+    };
+    let dir = tempfile::tempdir()?;
+    let weights = dir.path().join("w.safetensors");
+    policy.save(&weights)?;
+    // sb3-contrib's layout: [n_steps, n_envs, ...]; ours is env after env.
+    let all: Vec<usize> = (0..n).collect();
+    let mb = r.minibatch(&all, Device::Cpu, tch::Kind::Float)?;
+    let (e, t) = (n_envs as i64, per_env as i64);
+    let by_step = |x: &Tensor| -> anyhow::Result<Tensor> {
+        let mut shape = vec![e, t];
+        shape.extend_from_slice(&x.size()[1..]);
+        Ok(x.f_view(shape.as_slice())?.f_transpose(0, 1)?.f_contiguous()?)
+    };
+    let starts: Vec<f32> =
+        streams.iter().flat_map(|s| s[..per_env].iter().map(|s| f32::from(u8::from(s.episode_start)))).collect();
+    let (h, c) = r.lstm_states().context("a recurrent rollout")?;
+    let hidden = i64::from(spec.lstm_hidden);
+    let zeros = Tensor::zeros([n as i64], (tch::Kind::Float, Device::Cpu));
+    let tensors = [
+        ("obs", by_step(&mb.obs)?),
+        ("actions", by_step(&mb.actions.to_kind(tch::Kind::Float))?),
+        ("rewards", by_step(&zeros)?),
+        ("episode_starts", by_step(&Tensor::from_slice(&starts))?),
+        ("values", by_step(&mb.old_values)?),
+        ("log_probs", by_step(&mb.old_log_prob)?),
+        ("hidden", by_step(&Tensor::from_slice(h).f_view([n as i64, hidden])?)?),
+        ("cell", by_step(&Tensor::from_slice(c).f_view([n as i64, hidden])?)?),
+        ("last_values", Tensor::zeros([e], (tch::Kind::Float, Device::Cpu))),
+        ("dones", Tensor::zeros([e], (tch::Kind::Float, Device::Cpu))),
+    ];
+    let rollout_file = dir.path().join("r.safetensors");
+    let refs: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, t)| (*k, t)).collect();
+    Tensor::write_safetensors(&refs, &rollout_file)?;
+    drop((tensors, mb));
+    let case = serde_json::json!({
+        "weights": weights, "rollout": rollout_file, "output": dir.path().join("out.safetensors"),
+        "n_envs": n_envs, "n_steps": per_env, "batch_size": args.batch, "split_indices": splits, "time": true,
+        "threads": tch::get_num_threads(),
+        "hyper": {"n_epochs": args.epochs, "learning_rate": 1e-3, "gamma": 0.99, "gae_lambda": 0.95,
+                  "clip_range": 0.2, "ent_coef": 0.0, "vf_coef": 0.5, "max_grad_norm": 0.5},
+    });
+    let case_file = dir.path().join("case.json");
+    std::fs::write(&case_file, case.to_string())?;
+    std::fs::write(dir.path().join("rppo_sb3.py"), RPPO_SB3)?;
+    std::fs::write(dir.path().join("ppo_sb3.py"), PPO_SB3)?;
+    std::fs::write(dir.path().join("policy_torch.py"), POLICY_TORCH)?;
+    let sb3_seconds = || -> anyhow::Result<f64> {
+        let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
+            .arg(dir.path().join("rppo_sb3.py"))
+            .arg(&case_file)
+            .output()
+            .context("cannot run the venv's python for sb3-contrib")?;
+        if !out.status.success() {
+            bail!("sb3-contrib failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+        }
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("sb3-contrib output")?;
+        v["train_seconds"].as_f64().context("train_seconds")
+    };
+    let samples = (n * args.epochs as usize) as f64;
+    let (mut ours, mut theirs, mut wait) = (Vec::new(), Vec::new(), Vec::new());
+    for round in 0..args.repeat {
+        tracing::info!(round = round + 1, of = args.repeat, "recurrent: segdoom, sb3-contrib");
+        let u = timed()?;
+        ours.push(samples / u.seconds);
+        wait.push(u.decode_seconds / u.seconds);
+        theirs.push(samples / sb3_seconds()?);
+    }
+    let ratios: Vec<f64> = ours.iter().zip(&theirs).map(|(o, s)| o / s).collect();
+    Ok(RecurrentRow {
+        representation: name,
+        lstm_hidden: spec.lstm_hidden,
+        samples: n,
+        rounds: ours.len(),
+        segdoom_samples_per_second: median(&ours),
+        sb3_contrib_samples_per_second: median(&theirs),
+        ratio: median(&ratios),
+        ratio_range: range(&ratios),
+        decode_fraction: median(&wait),
+    })
+}
+
 /// SB3's side: the script the update test uses, and the torch network it
 /// imports, built in so the installed binary needs no checkout.
 const PPO_SB3: &str = include_str!("../../python/checks/ppo_sb3.py");
 const POLICY_TORCH: &str = include_str!("../../python/checks/policy_torch.py");
+const RPPO_SB3: &str = include_str!("../../python/checks/rppo_sb3.py");
 
 /// Runs the benchmark.
 pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
@@ -299,6 +437,12 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     let memory: Memory = rollout(&ss, &ss_streams, args.rollout_steps as usize)?.memory();
     tracing::info!("PPO update throughput, SS");
     let mut rows = vec![throughput("SS", &ss, &ss_streams, &args)?];
+    let recurrent = if args.recurrent {
+        tracing::info!("recurrent PPO update throughput, SS + LSTM 64");
+        Some(recurrent_throughput("SS+LSTM", &ss.clone().with_lstm(64), &ss_streams, &args)?)
+    } else {
+        None
+    };
     let per_env = (args.samples as u64).div_ceil(u64::from(args.envs));
     tracing::info!(steps = per_env, "collecting an RGB+SS rollout");
     let rgb_ss_streams = collect(&game, Representation::RgbSs, args.envs, per_env)?;
@@ -310,7 +454,7 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
         let doc = serde_json::json!({
             "memory": {"samples": memory.samples, "bytes": memory.bytes, "raw_uint8_bytes": memory.raw_uint8_bytes,
                        "sb3_float32_bytes": memory.sb3_float32_bytes},
-            "throughput": rows, "batch": args.batch, "epochs": args.epochs, "torch_threads": tch::get_num_threads(),
+            "throughput": rows, "recurrent": recurrent, "batch": args.batch, "epochs": args.epochs, "torch_threads": tch::get_num_threads(),
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
@@ -366,6 +510,21 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
                 rate
             );
         }
+    }
+    if let Some(r) = &recurrent {
+        println!(
+            "recurrent (LSTM {}) {:<8} {:>7} samples: sb3-contrib {:.0}/s, segdoom {:.0}/s, {:.2}x ({:.2}-{:.2}), \
+             decoding {:.1}%",
+            r.lstm_hidden,
+            r.representation,
+            r.samples,
+            r.sb3_contrib_samples_per_second,
+            r.segdoom_samples_per_second,
+            r.ratio,
+            r.ratio_range.0,
+            r.ratio_range.1,
+            100.0 * r.decode_fraction
+        );
     }
     println!("SB3 and segdoom train in float32; bf16 is segdoom with precision = \"bf16\" (SB3 has no such mode)");
     println!("decoding: share of each update spent turning stored frames into the minibatch tensor");

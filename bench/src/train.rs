@@ -94,7 +94,7 @@ fn sb3_side(config: &TrainConfig, n_steps: u32, rollouts: u32, dir: &std::path::
     if d.representation != segdoom_policy::Representation::Ss || (d.game.width, d.game.height) != (256, 144) {
         bail!("the SB3 baseline builds 256x144 SS observations: use thesis-ss");
     }
-    let spec = config.actor.env.spec()?;
+    let spec = config.actor.spec()?;
     let mut cmd = Command::new(env!("SEGDOOM_PYTHON_EXE"));
     cmd.arg(dir.join("sb3_train.py"))
         .arg("--wad")

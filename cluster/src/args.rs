@@ -18,9 +18,11 @@ pub struct RunArgs {
     #[arg(long, value_name = "FILE", conflicts_with = "preset")]
     pub config: Option<PathBuf>,
     /// A built-in run config instead of --config: quick (Map 1, SS, 600k
-    /// steps, ~35-40 min on 2 cores), cartpole, thesis-rgb, thesis-ss,
-    /// thesis-rgb-ss, thesis-ss4 (the thesis runs on Map 1), and
-    /// thesis-REPR-MAP for those four on each thesis map (map1,
+    /// steps, ~35-40 min on 2 cores), cartpole, cartpole-novel (recurrent
+    /// PPO on CartPole's positions only), thesis-rgb, thesis-ss,
+    /// thesis-rgb-ss, thesis-ss4 (the thesis runs on Map 1), rppo-ss and
+    /// rppo-ss-2xdr (the thesis' recurrent PPO agents, Map 1), and
+    /// thesis-REPR-MAP for the four thesis-REPR on each thesis map (map1,
     /// map1-alt-wall, map1-alt-all, map2, map3; e.g. thesis-ss-map2).
     #[arg(long)]
     pub preset: Option<String>,

@@ -25,13 +25,16 @@ use crate::{Error, Result};
 /// The presets in `configs/`, built in so `--preset` works anywhere. The
 /// thesis runs on the other maps, `thesis-REPR-MAP`, are made from these
 /// (see [`preset_names`]).
-pub const PRESETS: [(&str, &str); 6] = [
+pub const PRESETS: [(&str, &str); 9] = [
     ("quick", include_str!("../../configs/quick.toml")),
     ("cartpole", include_str!("../../configs/cartpole.toml")),
+    ("cartpole-novel", include_str!("../../configs/cartpole-novel.toml")),
     ("thesis-rgb", include_str!("../../configs/thesis-rgb.toml")),
     ("thesis-ss", include_str!("../../configs/thesis-ss.toml")),
     ("thesis-rgb-ss", include_str!("../../configs/thesis-rgb-ss.toml")),
     ("thesis-ss4", include_str!("../../configs/thesis-ss4.toml")),
+    ("rppo-ss", include_str!("../../configs/rppo-ss.toml")),
+    ("rppo-ss-2xdr", include_str!("../../configs/rppo-ss-2xdr.toml")),
 ];
 
 /// The preset used without `--config` or `--preset`.
@@ -418,6 +421,38 @@ mod tests {
             let err = load(&Source::Preset(typo.into()), None, |_| {}).unwrap_err().to_string();
             assert!(err.contains("map1-alt-wall") && err.contains("rgb-ss"), "{typo}: {err}");
         }
+    }
+
+    /// The recurrent presets: the thesis' RPPO(1, SS) and RPPO(1, SS, 2xDR),
+    /// and rl-zoo's RecurrentPPO CartPoleNoVel-v1 on CartPole's positions.
+    #[test]
+    fn recurrent_presets_are_the_thesis_rppo_and_rl_zoos_cartpole_novel() {
+        let maps = maps();
+        let load_preset = |name: &str| load(&Source::Preset(name.into()), Some(&maps), |_| {}).unwrap().config;
+        let (ss, dr) = (load_preset("rppo-ss"), load_preset("rppo-ss-2xdr"));
+        for c in [&ss, &dr] {
+            let p = &c.learner.ppo;
+            assert_eq!(c.actor.lstm_hidden, 64);
+            assert_eq!((p.n_steps, p.batch_size, p.learning_rate, c.actor.envs), (2048, 64, 5e-4, 4));
+            let EnvConfig::Doom(d) = &c.actor.env else { panic!("doom") };
+            assert_eq!(d.representation, segdoom_policy::Representation::Ss);
+            assert!(d.reward.thesis_compat);
+        }
+        let (EnvConfig::Doom(a), EnvConfig::Doom(b)) = (&ss.actor.env, &dr.actor.env) else { panic!("doom") };
+        assert_eq!((b.reward.frag, b.reward.damage), (2.0 * a.reward.frag, 2.0 * a.reward.damage));
+        assert_eq!(
+            segdoom_actor::reward::RewardConfig { frag: a.reward.frag, damage: a.reward.damage, ..b.reward.clone() },
+            a.reward,
+            "only frag and damage doubled"
+        );
+        let novel = load_preset("cartpole-novel");
+        assert_eq!(novel.actor.lstm_hidden, 64);
+        let EnvConfig::Gym(g) = &novel.actor.env else { panic!("gym") };
+        assert_eq!((g.id.as_str(), g.obs_indices.as_deref()), ("CartPole-v1", Some(&[0, 2][..])));
+        let p = &novel.learner.ppo;
+        assert_eq!((novel.actor.envs, p.n_steps, p.batch_size, p.n_epochs), (8, 32, 256, 20));
+        assert!(p.total_steps <= 300_000);
+        assert!(preset_names().iter().any(|n| n == "cartpole-novel"));
     }
 
     /// `thesis-REPR-MAP` is `thesis-REPR` on that map, under its own run id:

@@ -116,7 +116,7 @@ pub fn evaluate(job: &EvalJob<'_>, session: &zenoh::Session, shutdown: &Shutdown
     let _weights = match job.checkpoint {
         Some(dir) => {
             let (policy, _, state) = segdoom_learner::checkpoint::load(dir, tch::Device::Cpu)?;
-            let spec = actor.env.spec()?;
+            let spec = actor.spec()?;
             if policy.spec() != &spec {
                 return Err(Error::Run(format!(
                     "the checkpoint in {} is for {:?}, the config's environment needs {spec:?}",

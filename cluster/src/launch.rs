@@ -292,7 +292,7 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     let run_dir = job.run_dir.clone().unwrap_or_else(|| default_run_dir(&run));
     // The network must be buildable, and a minibatch fit in the rollout,
     // before anything starts.
-    config.actor.env.spec()?;
+    config.actor.spec()?;
     config.check_rollout()?;
     prepare_run_dir(&job.loaded, &run_dir, job.resume)?;
     let run_config = run_dir.join("config.toml");

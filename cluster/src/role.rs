@@ -64,7 +64,7 @@ pub fn learner(run: &RunConfig, config_toml: String, run_dir: PathBuf, resume: b
     Ok(LearnerRole {
         config: run.learner.clone(),
         run: RunId::new(run.run.clone())?,
-        spec: run.actor.env.spec()?,
+        spec: run.actor.spec()?,
         config_toml,
         run_dir,
         resume,

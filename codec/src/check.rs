@@ -34,7 +34,8 @@ pub enum Reason {
     Steps,
     /// A frame that does not fit the network's input, or does not decode.
     Frames,
-    /// A vector observation of the wrong length.
+    /// A vector observation (or a recurrent policy's LSTM state) of the
+    /// wrong length.
     Vector,
     /// An action the network does not have.
     Action,
@@ -208,11 +209,33 @@ pub fn check_chunk_bytes(
             return reject(Reason::Steps, format!("more than {} steps", limits.max_steps));
         }
         check_scalar("last_value", env.last_value)?;
+        check_lstm_state(env, &limits.spec)?;
         for s in &env.steps {
             check_step(s, layout, limits, scratch)?;
         }
     }
     Ok(chunk)
+}
+
+/// A recurrent network's chunk carries each env's starting LSTM state, h and
+/// c of `lstm_hidden` floats; a feed-forward network's carries none.
+fn check_lstm_state(env: &v1::EnvSteps, spec: &v1::NetworkSpec) -> Result<(), Rejection> {
+    let want = spec.lstm_hidden as usize;
+    if env.lstm_hidden.len() != want || env.lstm_cell.len() != want {
+        return reject(
+            Reason::Vector,
+            format!(
+                "an LSTM state of {} and {} floats for environment {}, the network's is {want}",
+                env.lstm_hidden.len(),
+                env.lstm_cell.len(),
+                env.env_index
+            ),
+        );
+    }
+    for &v in env.lstm_hidden.iter().chain(&env.lstm_cell) {
+        check_scalar("LSTM state", v)?;
+    }
+    Ok(())
 }
 
 fn check_scalar(what: &str, v: f32) -> Result<(), Rejection> {
@@ -379,6 +402,26 @@ mod tests {
         assert_eq!(reason(&vector(vec![0.5]), &l), Some(Reason::Vector));
         assert_eq!(reason(&vector(vec![0.5, f32::NAN]), &l), Some(Reason::NonFinite));
         assert!(max_step_bytes(&l.spec) >= 2 * 4);
+        // A recurrent network's chunks carry each env's starting LSTM state
+        // of the network's width; a feed-forward one's none.
+        let good = vector(vec![0.5, -0.5]);
+        let mut recurrent = l.clone();
+        recurrent.spec.lstm_hidden = 3;
+        assert_eq!(reason(&good, &recurrent), Some(Reason::Vector), "no state");
+        let with_state = |h: Vec<f32>, c: Vec<f32>| {
+            let mut g = good.clone();
+            g.envs[0].lstm_hidden = h;
+            g.envs[0].lstm_cell = c;
+            g
+        };
+        assert_eq!(reason(&with_state(vec![0.1; 3], vec![-2.0; 3]), &recurrent), None);
+        assert_eq!(reason(&with_state(vec![0.1; 3], vec![-2.0; 2]), &recurrent), Some(Reason::Vector));
+        assert_eq!(reason(&with_state(vec![0.1, f32::NAN, 0.0], vec![0.0; 3]), &recurrent), Some(Reason::NonFinite));
+        assert_eq!(
+            reason(&with_state(vec![0.1; 3], vec![0.0; 3]), &l),
+            Some(Reason::Vector),
+            "a state the network lacks"
+        );
         let rgb = limits(v1::Representation::Rgb).spec;
         assert!(max_step_bytes(&rgb) >= 3 * 24, "a raw RGB frame fits");
     }

@@ -3,9 +3,12 @@
 //!
 //! # Layout
 //! - [`service`]: the learner process on the bus (sync mode).
-//! - [`buffer`]: rollouts kept in their wire encoding, decoded per minibatch.
+//! - [`buffer`]: rollouts kept in their wire encoding, decoded per minibatch
+//!   (recurrent: LSTM states per sample, rebuilt by replaying the behaviour
+//!   weights, and sb3-contrib's padded sequence minibatches).
 //! - [`gae`]: advantages per actor-environment stream, SB3's way.
-//! - [`ppo`]: the losses and one gradient step; [`update`]: the epochs.
+//! - [`ppo`]: the losses and one gradient step (masked over sequences for a
+//!   recurrent policy); [`update`]: the epochs.
 //! - [`checkpoint`], [`metrics`] (CSV and TensorBoard; Adam and the event
 //!   writer come from `segdoom-torchkit`).
 

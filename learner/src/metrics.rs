@@ -37,6 +37,10 @@ pub struct Progress {
     pub memory: Memory,
     /// The last update's stats.
     pub last_update: UpdateStats,
+    /// Recurrent runs: the largest difference between an LSTM state the
+    /// learner replayed and the one the wire carried for the same step, last
+    /// update (`train/lstm_state_replay_error`; float rounding only).
+    pub lstm_replay_error: Option<f64>,
 }
 
 /// Episodes' returns for `rollout/ep_rew_mean` (SB3 keeps the last 100).
@@ -249,6 +253,10 @@ impl Metrics {
         self.csv.flush().map_err(|e| Error::Metrics(e.to_string()))?;
         let mut scalars: Vec<(&str, f64)> = COLUMNS.iter().copied().zip(values).collect();
         scalars.push(("train/policy_lag", p.policy_lag));
+        if let Some(e) = p.lstm_replay_error {
+            // TensorBoard only: the CSV's columns stay those of every run.
+            scalars.push(("train/lstm_state_replay_error", e));
+        }
         self.tb.scalars(p.steps as i64, &scalars).map_err(|e| Error::Metrics(e.to_string()))
     }
 }

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use segdoom_policy::Policy;
-use segdoom_policy::net::{entropy, log_prob};
+use segdoom_policy::net::{LstmState, entropy, log_prob};
 
 use crate::Result;
 use segdoom_torchkit::adam::{Adam, grad_norm_scale};
@@ -108,6 +108,25 @@ pub struct Minibatch {
     pub returns: Tensor,
 }
 
+/// A padded sequence minibatch of a recurrent policy, on its device
+/// (sb3-contrib's `RecurrentRolloutBufferSamples`): `n_seq` sequences of
+/// equal padded length, flattened sequence by sequence.
+#[derive(Debug)]
+pub struct SeqMinibatch {
+    /// The padded samples (padding rows are zeros).
+    pub mb: Minibatch,
+    /// True on the real rows, bool `[n_seq * max_len]`.
+    pub mask: Tensor,
+    /// Sequences.
+    pub n_seq: i64,
+    /// Real rows.
+    pub real: usize,
+    /// The state entering each sequence's first step, `[n_seq, H]`.
+    pub state: LstmState,
+    /// 1.0 where a step begins an episode, `[n_seq * max_len]`.
+    pub episode_starts: Tensor,
+}
+
 /// What one gradient step measured (SB3's train/* metrics).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct StepStats {
@@ -164,6 +183,51 @@ pub fn losses(policy: &Policy, mb: &Minibatch, config: &PpoConfig, clip_range: f
     (loss, stats)
 }
 
+/// The PPO losses of a sequence minibatch under the current recurrent
+/// network (train mode), as sb3-contrib's `RecurrentPPO.train`: every mean
+/// over the real rows only, advantages normalised over them.
+pub fn sequence_losses(
+    policy: &Policy,
+    smb: &SeqMinibatch,
+    config: &PpoConfig,
+    clip_range: f64,
+) -> (Tensor, StepStats) {
+    let mb = &smb.mb;
+    let (out, _) = policy.forward_seq_t(&mb.obs, smb.n_seq, &smb.state, &smb.episode_starts, true);
+    let m = &smb.mask;
+    let lp = log_prob(&out.logits, &mb.actions);
+    let ent = entropy(&out.logits);
+    let mut adv = mb.advantages.shallow_clone();
+    if config.normalize_advantage && smb.real > 1 {
+        let real = adv.masked_select(m);
+        adv = (&adv - real.mean(Kind::Float)) / (real.std(true) + 1e-8);
+    }
+    let ratio = (&lp - &mb.old_log_prob).exp();
+    let l1 = &adv * &ratio;
+    let l2 = &adv * ratio.clamp(1.0 - clip_range, 1.0 + clip_range);
+    let policy_loss = -l1.minimum(&l2).masked_select(m).mean(Kind::Float);
+    let values_pred = match config.clip_range_vf {
+        None => out.values.shallow_clone(),
+        Some(c) => &mb.old_values + (&out.values - &mb.old_values).clamp(-c, c),
+    };
+    let value_loss = (&mb.returns - values_pred).square().masked_select(m).mean(Kind::Float);
+    let entropy_loss = -ent.masked_select(m).mean(Kind::Float);
+    let loss = &policy_loss + &entropy_loss * config.ent_coef + &value_loss * config.vf_coef;
+    let stats = tch::no_grad(|| {
+        let log_ratio = &lp - &mb.old_log_prob;
+        let clipped = (&ratio - 1.0).abs().gt(clip_range).to_kind(Kind::Float);
+        StepStats {
+            policy_gradient_loss: scalar(&policy_loss),
+            value_loss: scalar(&value_loss),
+            entropy_loss: scalar(&entropy_loss),
+            approx_kl: scalar(&((log_ratio.exp() - 1.0) - &log_ratio).masked_select(m).mean(Kind::Float)),
+            clip_fraction: scalar(&clipped.masked_select(m).mean(Kind::Float)),
+            loss: scalar(&loss),
+        }
+    });
+    (loss, stats)
+}
+
 /// The trainable parameters by name (what the optimiser updates).
 pub fn trainable(policy: &Policy) -> Vec<(String, Tensor)> {
     let mut v: Vec<(String, Tensor)> =
@@ -200,13 +264,38 @@ pub fn step(
     clip_range: f64,
 ) -> Result<Stepped> {
     let (loss, stats) = losses(policy, mb, config, clip_range);
+    apply(policy, adam, params, &loss, stats, config)
+}
+
+/// [`step`] on a sequence minibatch of a recurrent policy
+/// ([`sequence_losses`]); the same non-finite, KL-stop, clipping and Adam.
+pub fn step_sequences(
+    policy: &Policy,
+    adam: &mut Adam,
+    params: &[(String, Tensor)],
+    smb: &SeqMinibatch,
+    config: &PpoConfig,
+    clip_range: f64,
+) -> Result<Stepped> {
+    let (loss, stats) = sequence_losses(policy, smb, config, clip_range);
+    apply(policy, adam, params, &loss, stats, config)
+}
+
+fn apply(
+    policy: &Policy,
+    adam: &mut Adam,
+    params: &[(String, Tensor)],
+    loss: &Tensor,
+    stats: StepStats,
+    config: &PpoConfig,
+) -> Result<Stepped> {
     if !stats.loss.is_finite() {
         return Ok(Stepped::NonFinite);
     }
     if config.target_kl.is_some_and(|t| stats.approx_kl > 1.5 * t) {
         return Ok(Stepped::KlStop);
     }
-    let grads = Tensor::f_run_backward(&[&loss], &policy.gradient_inputs(params), false, false)?;
+    let grads = Tensor::f_run_backward(&[loss], &policy.gradient_inputs(params), false, false)?;
     // The norm is computed for clipping anyway: checking it costs nothing.
     let (norm, scale) = grad_norm_scale(&grads, config.max_grad_norm);
     if !norm.is_finite() {

@@ -13,6 +13,19 @@
 //! runs across two streams; a gap in an actor's sequence numbers drops that
 //! actor's partial rollout (counted), never splices it.
 //!
+//! Recurrent runs (a spec with `lstm_hidden`): each accepted chunk's
+//! carried LSTM state (per env, before its first step) is kept with the
+//! stream; the learner keeps float32 copies of the weights of the versions
+//! it published that steps may still have (the current one, and in async
+//! mode `max_policy_lag` before it) and rebuilds every other step's state
+//! by replaying each step's own behaviour weights
+//! ([`Rollout::replay_states`]), checked against the carried states
+//! (`train/lstm_state_replay_error`). Once a step of a chunk is dropped
+//! (stale), the rest of that env's chunk goes too, counted as stale (their
+//! entering states are unknown); the stream resumes at the next chunk with
+//! its carried state, as a new sequence, the part before it bootstrapped
+//! from the first dropped step's value.
+//!
 //! Nothing from the bus is trusted: a chunk is kept only from a live actor,
 //! once [`check_chunk`] passed it whole against the run and its network;
 //! everything refused or dropped is counted by reason in the learner's
@@ -21,7 +34,7 @@
 //! of its own epoch, so actors of a learner that died and restarted go on
 //! without being told.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -40,7 +53,7 @@ use serde::{Deserialize, Serialize};
 use tch::Tensor;
 use zenoh::Wait;
 
-use crate::buffer::{Carry, Rollout};
+use crate::buffer::{Carry, KnownState, Rollout};
 use crate::checkpoint::{self, State};
 pub use crate::metrics::{EpisodeMeans, Progress};
 use crate::metrics::{EpisodeWindow, Metrics};
@@ -194,6 +207,21 @@ struct StreamBuf {
     steps: Vec<Step>,
     last_value: f32,
     carry: Carry,
+    /// Recurrent: the state the wire carried at each accepted chunk's first
+    /// step (`at` its index in `steps`).
+    chunk_states: Vec<KnownState>,
+    /// Recurrent: where steps were dropped inside the stream, the index of
+    /// the next kept step and the behaviour value of the first dropped one
+    /// (the bootstrap of the part before). A new sequence starts there.
+    breaks: Vec<(usize, f32)>,
+}
+
+impl StreamBuf {
+    fn clear(&mut self) {
+        self.steps.clear();
+        self.chunk_states.clear();
+        self.breaks.clear();
+    }
 }
 
 /// What a learner trains and where its files go.
@@ -470,6 +498,10 @@ struct Learner<'a> {
     rng: SplitMix64,
     /// (actor, env) -> this rollout's steps.
     streams: BTreeMap<(String, u32), StreamBuf>,
+    /// Recurrent: float32 copies of the weights of the last versions
+    /// published, oldest first (the newest is the current policy's), to
+    /// replay LSTM states with each step's own behaviour weights.
+    behaviour: VecDeque<(u64, Policy)>,
     next_sequence: HashMap<String, u64>,
     /// Actors whose rollout for the current version is complete.
     done: BTreeSet<String>,
@@ -586,7 +618,7 @@ impl<'a> Learner<'a> {
     /// shuffling RNG and episode window too, so resuming is exact).
     fn new(job: &Job<'a>, policy: Policy, state: &State) -> Self {
         let config = job.config;
-        Self {
+        let mut learner = Self {
             config,
             config_toml: job.config_toml,
             spec: job.spec,
@@ -602,6 +634,40 @@ impl<'a> Learner<'a> {
             limits: chunk_limits(config, job.spec, job.run),
             scratch: Vec::new(),
             counts: Counts { epoch: state.epoch + 1, ..Counts::default() },
+            behaviour: VecDeque::new(),
+        };
+        learner.keep_behaviour(state.version);
+        learner
+    }
+
+    /// Versions whose weights recurrent replay may need: the current one,
+    /// and in async mode `max_policy_lag` before it.
+    fn versions_kept(&self) -> usize {
+        match self.config.mode {
+            Mode::Sync => 1,
+            Mode::Async => usize::try_from(self.config.max_policy_lag).unwrap_or(usize::MAX).saturating_add(1),
+        }
+    }
+
+    /// Keeps a float32 copy of the current weights as `version`'s behaviour
+    /// policy (recurrent runs only), dropping versions no step may have.
+    fn keep_behaviour(&mut self, version: u64) {
+        if !self.spec.is_recurrent() {
+            return;
+        }
+        let copy =
+            Policy::new(self.spec.clone(), self.policy.device(), 0).inspect(|p| restore(p, &snapshot(&self.policy)));
+        match copy {
+            Ok(p) => {
+                self.behaviour.retain(|(v, _)| *v != version);
+                self.behaviour.push_back((version, p));
+            }
+            // Steps of this version then fail the replay (and the update),
+            // never train on wrong states.
+            Err(e) => tracing::error!(version, "no copy of the behaviour weights: {e}"),
+        }
+        while self.behaviour.len() > self.versions_kept() {
+            self.behaviour.pop_front();
         }
     }
 
@@ -617,6 +683,7 @@ impl<'a> Learner<'a> {
             self.counts.dropped_small += samples;
             progress.dropped_samples += samples;
             progress.version += 1;
+            self.keep_behaviour(progress.version);
             tracing::warn!(samples, "too few samples for a batch-norm update: skipped");
             return Ok(true);
         }
@@ -642,6 +709,8 @@ impl<'a> Learner<'a> {
         progress.steps += samples;
         progress.updates += 1;
         progress.version += 1;
+        self.keep_behaviour(progress.version);
+        progress.lstm_replay_error = rollout.is_recurrent().then(|| f64::from(rollout.replay_error()));
         progress.memory = rollout.memory();
         progress.last_update = stats;
         progress.episodes = self.window.seen;
@@ -698,20 +767,38 @@ impl<'a> Learner<'a> {
         self.next_sequence.insert(actor.clone(), chunk.sequence.saturating_add(1));
         let mut stale = 0;
         let total: u64 = chunk.envs.iter().map(|e| e.steps.len() as u64).sum();
+        let recurrent = self.spec.is_recurrent();
         for env in chunk.envs {
             let buf = self.streams.entry((actor.clone(), env.env_index)).or_default();
+            let first = buf.steps.len();
+            // Recurrent: a step dropped leaves the rest of the env's chunk
+            // without known entering states: they go too.
+            let mut cut = false;
             for s in env.steps {
                 // Sync: only samples of the current policy; async: those at
                 // most max_policy_lag versions old.
-                let fresh = match self.config.mode {
-                    Mode::Sync => s.policy_version == version,
-                    Mode::Async => {
-                        s.policy_version <= version && version - s.policy_version <= self.config.max_policy_lag
-                    }
-                };
+                let fresh = !cut
+                    && match self.config.mode {
+                        Mode::Sync => s.policy_version == version,
+                        Mode::Async => {
+                            s.policy_version <= version && version - s.policy_version <= self.config.max_policy_lag
+                        }
+                    };
                 if fresh {
+                    if recurrent && buf.steps.len() == first {
+                        let (h, c) = (env.lstm_hidden.clone(), env.lstm_cell.clone());
+                        buf.chunk_states.push(KnownState { at: first, h, c });
+                    }
                     buf.steps.push(s);
                 } else {
+                    if recurrent
+                        && !cut
+                        && !buf.steps.is_empty()
+                        && buf.breaks.last().is_none_or(|b| b.0 != buf.steps.len())
+                    {
+                        buf.breaks.push((buf.steps.len(), s.value));
+                    }
+                    cut = recurrent;
                     stale += 1;
                 }
             }
@@ -736,7 +823,7 @@ impl<'a> Learner<'a> {
         for ((a, _), buf) in self.streams.iter_mut() {
             if a == actor {
                 n += buf.steps.len() as u64;
-                buf.steps.clear();
+                buf.clear();
                 // The stream no longer continues: SS(k) starts afresh.
                 buf.carry = Carry::default();
             }
@@ -808,13 +895,21 @@ impl<'a> Learner<'a> {
         let (mut samples, mut lag) = (0, 0u64);
         for buf in self.streams.values_mut() {
             if buf.steps.is_empty() {
+                buf.clear();
                 continue;
             }
             samples += buf.steps.len() as u64;
             lag += buf.steps.iter().map(|s| version.saturating_sub(s.policy_version)).sum::<u64>();
-            rollout.add_stream(&buf.steps, buf.last_value, &mut buf.carry, gamma, lambda)?;
-            buf.steps.clear();
+            if rollout.is_recurrent() {
+                add_segments(&mut rollout, buf, gamma, lambda)?;
+            } else {
+                rollout.add_stream(&buf.steps, buf.last_value, &mut buf.carry, gamma, lambda)?;
+            }
+            buf.clear();
         }
+        let behaviour = &self.behaviour;
+        let find = |v: u64| behaviour.iter().find(|(k, _)| *k == v).map(|(_, p)| p);
+        rollout.replay_states(&find, self.policy.device())?;
         self.done.clear();
         Ok((rollout, samples, lag as f64 / samples.max(1) as f64))
     }
@@ -832,6 +927,34 @@ impl<'a> Learner<'a> {
         };
         checkpoint::save(self.run_dir, &self.policy, adam, &state)
     }
+}
+
+/// Adds a recurrent stream's steps, one stream per part between the places
+/// steps were dropped (each starts a sequence with the state its chunk
+/// carried; each but the last bootstraps from the first dropped step's value).
+fn add_segments(rollout: &mut Rollout, buf: &mut StreamBuf, gamma: f32, lambda: f32) -> Result<()> {
+    let n = buf.steps.len();
+    let mut bounds: Vec<(usize, usize, f32)> = Vec::new();
+    let mut from = 0;
+    for &(at, value) in &buf.breaks {
+        if at > from && at <= n {
+            bounds.push((from, at, value));
+            from = at;
+        }
+    }
+    if from < n {
+        bounds.push((from, n, buf.last_value));
+    }
+    for (from, to, last_value) in bounds {
+        let known: Vec<KnownState> = buf
+            .chunk_states
+            .iter()
+            .filter(|k| (from..to).contains(&k.at))
+            .map(|k| KnownState { at: k.at - from, h: k.h.clone(), c: k.c.clone() })
+            .collect();
+        rollout.add_recurrent_stream(&buf.steps[from..to], last_value, &mut buf.carry, gamma, lambda, &known)?;
+    }
+    Ok(())
 }
 
 /// Where a run's files go by default: `runs/<run>`.
@@ -928,6 +1051,68 @@ mod tests {
         assert!(!l.async_ready(&live), "2 of n_steps samples");
         let (_, samples, lag) = l.rollout(5).unwrap();
         assert_eq!((samples, lag), (2, 0.5));
+    }
+
+    /// Recurrent, async: a dropped step takes the rest of its env's chunk
+    /// with it (their entering states are unknown), the stream resumes at
+    /// the next chunk with its carried state, and each part trains as a
+    /// stream of its own, replayed with its steps' own versions.
+    #[test]
+    fn recurrent_streams_resume_at_the_next_chunk_after_dropped_steps() {
+        let config: &'static LearnerConfig =
+            Box::leak(Box::new(LearnerConfig { mode: Mode::Async, max_policy_lag: 1, ..LearnerConfig::default() }));
+        let spec: &'static NetworkSpec = Box::leak(Box::new(NetworkSpec::mlp(4, 2).with_lstm(3)));
+        let run: &'static RunId = Box::leak(Box::new(RunId::new("r").unwrap()));
+        let job = Job { config, config_toml: "", spec, run, run_dir: Path::new("/nonexistent"), resume: false };
+        let state = State { version: 6, ..State::default() };
+        let mut l = Learner::new(&job, Policy::new(spec.clone(), tch::Device::Cpu, 0).unwrap(), &state);
+        assert_eq!(l.behaviour.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [6]);
+        let live: BTreeSet<String> = ["a".to_string()].into();
+        let rchunk = |sequence: u64, versions: &[u64], h: f32| {
+            let mut c = segdoom_proto::decode::<RolloutChunk>(&chunk("a", sequence, versions, false)).unwrap();
+            for (i, s) in c.envs[0].steps.iter_mut().enumerate() {
+                s.value = 10.0 * sequence as f32 + i as f32;
+            }
+            (c.envs[0].lstm_hidden, c.envs[0].lstm_cell) = (vec![h; 3], vec![-h; 3]);
+            c.encode_to_vec()
+        };
+        assert_eq!(l.accept(KEY, rchunk(0, &[5, 6], 0.1), 6, &live), 0);
+        // Version 7 is not published yet: it and the step after it go.
+        assert_eq!(l.accept(KEY, rchunk(1, &[6, 7, 7], 0.2), 6, &live), 2);
+        assert_eq!(l.accept(KEY, rchunk(2, &[6, 6], 0.3), 6, &live), 0);
+        // Too old (4) at the chunk's start: the whole env's chunk goes.
+        assert_eq!(l.accept(KEY, rchunk(3, &[4, 5], 0.4), 6, &live), 2);
+        assert_eq!(l.counts.dropped_stale, 4);
+        let buf = &l.streams[&("a".to_string(), 0)];
+        assert_eq!(buf.steps.len(), 5);
+        assert_eq!(buf.chunk_states.iter().map(|k| (k.at, k.h[0])).collect::<Vec<_>>(), [(0, 0.1), (2, 0.2), (3, 0.3)]);
+        assert_eq!(buf.breaks, [(3, 11.0), (5, 30.0)], "the next kept step, and the value after the last kept one");
+        // Version 5's weights are gone: its steps cannot be replayed.
+        assert!(l.rollout(6).is_err());
+        assert_eq!(l.accept(KEY, rchunk(4, &[5, 6], 0.5), 6, &live), 0);
+        let old = Policy::new(spec.clone(), tch::Device::Cpu, 1).unwrap();
+        l.behaviour.push_front((5, old));
+        let (rollout, samples, _) = l.rollout(6).unwrap();
+        assert_eq!((rollout.len(), samples), (2, 2));
+        assert!(rollout.replay_error().is_finite());
+        // Two parts of one stream: the second enters with its carried state.
+        assert_eq!(l.accept(KEY, rchunk(5, &[6, 6, 7], 0.6), 6, &live), 1);
+        assert_eq!(l.accept(KEY, rchunk(6, &[6, 6], 0.7), 6, &live), 0);
+        let (mut rollout, _, _) = l.rollout(6).unwrap();
+        assert_eq!(rollout.len(), 4);
+        rollout.replay_states(&|_| None, tch::Device::Cpu).unwrap();
+        let smb = rollout.sequence_minibatch(&[0, 1, 2, 3], tch::Device::Cpu, tch::Kind::Float).unwrap();
+        assert_eq!(smb.n_seq, 2, "a sequence starts where steps were dropped");
+        let h: Vec<f32> = Vec::try_from(smb.state.h.get(1)).unwrap();
+        assert_eq!(h, [0.7; 3]);
+        assert_eq!(rollout.returns.len(), 4);
+        // The GAE of the first part bootstraps from the first dropped step's value (52).
+        let want = 0.99 * 52.0;
+        assert!((rollout.returns[1] - want).abs() < 1e-3, "{}", rollout.returns[1]);
+        // Versions kept: the current one and max_policy_lag before it.
+        l.keep_behaviour(7);
+        l.keep_behaviour(8);
+        assert_eq!(l.behaviour.iter().map(|(v, _)| *v).collect::<Vec<_>>(), [7, 8]);
     }
 
     /// Sync with three actors: one delivers, one is late, one dies mid-way.

@@ -18,7 +18,7 @@ use tch::Device;
 use crate::Result;
 use crate::buffer::Rollout;
 use crate::gae::explained_variance;
-use crate::ppo::{PpoConfig, StepStats, Stepped, step, trainable};
+use crate::ppo::{Minibatch, PpoConfig, SeqMinibatch, StepStats, Stepped, step, step_sequences, trainable};
 use segdoom_torchkit::adam::Adam;
 
 /// What an update did.
@@ -65,6 +65,10 @@ impl Decoding {
 /// Runs PPO's epochs on `rollout` after `steps_done` environment steps,
 /// decoding minibatches as `decoding` says ([`Decoding::for_device`] is the
 /// right choice for `device`).
+///
+/// A recurrent rollout trains on sequence minibatches, as sb3-contrib's
+/// `RecurrentPPO`: each epoch's split index is drawn from `rng` up front
+/// ([`update_recurrent`] takes them given).
 #[allow(clippy::too_many_arguments)]
 pub fn update(
     policy: &Policy,
@@ -76,16 +80,73 @@ pub fn update(
     device: Device,
     decoding: Decoding,
 ) -> Result<UpdateStats> {
+    let n = rollout.len();
+    if rollout.is_recurrent() {
+        let splits: Vec<usize> = (0..config.n_epochs).map(|_| (rng.next_u64() % n.max(1) as u64) as usize).collect();
+        return update_recurrent(policy, adam, rollout, config, steps_done, &splits, device, decoding);
+    }
+    // Every epoch's order is drawn up front, so the generator advances the
+    // same way whatever the decoding thread's timing (also when target_kl
+    // ends the update early: deterministic, if not what a lazy draw gives).
+    let orders: Vec<Vec<usize>> = (0..config.n_epochs).map(|_| permutation(n, rng)).collect();
+    epochs(policy, adam, rollout, config, steps_done, &orders, device, decoding)
+}
+
+/// The recurrent update with each epoch's split index given (sb3-contrib's
+/// `np.random.randint(N)` in `RecurrentRolloutBuffer.get`): epoch e visits
+/// samples `splits[e]..N` then `0..splits[e]` (env-major, as the rollout
+/// holds them) in consecutive minibatches of `batch_size`, the last one
+/// partial, each cut into padded sequences ([`Rollout::sequence_minibatch`]).
+/// `splits` holds one index per epoch, each below the rollout's length.
+#[allow(clippy::too_many_arguments)]
+pub fn update_recurrent(
+    policy: &Policy,
+    adam: &mut Adam,
+    rollout: &Rollout,
+    config: &PpoConfig,
+    steps_done: u64,
+    splits: &[usize],
+    device: Device,
+    decoding: Decoding,
+) -> Result<UpdateStats> {
+    let n = rollout.len();
+    if !rollout.is_recurrent() || !policy.is_recurrent() {
+        return Err(crate::Error::Rollout("a recurrent update needs a recurrent network and rollout".into()));
+    }
+    if splits.len() != config.n_epochs as usize || splits.iter().any(|&s| s >= n.max(1)) {
+        return Err(crate::Error::Rollout(format!(
+            "split indices {splits:?} for {} epochs over {n} samples",
+            config.n_epochs
+        )));
+    }
+    let orders: Vec<Vec<usize>> = splits.iter().map(|&s| (s..n).chain(0..s).collect()).collect();
+    epochs(policy, adam, rollout, config, steps_done, &orders, device, decoding)
+}
+
+/// A decoded minibatch of either kind.
+enum Batch {
+    Flat(Minibatch),
+    Seq(Box<SeqMinibatch>),
+}
+
+/// The epochs over `orders` (one per epoch).
+#[allow(clippy::too_many_arguments)]
+fn epochs(
+    policy: &Policy,
+    adam: &mut Adam,
+    rollout: &Rollout,
+    config: &PpoConfig,
+    steps_done: u64,
+    orders: &[Vec<usize>],
+    device: Device,
+    decoding: Decoding,
+) -> Result<UpdateStats> {
     let started = Instant::now();
     let (lr, clip) = config.schedules(steps_done);
     adam.lr = lr;
     let params = trainable(policy);
     let n = rollout.len();
     let batch = (config.batch_size as usize).clamp(1, n.max(1));
-    // Every epoch's order is drawn up front, so the generator advances the
-    // same way whatever the decoding thread's timing (also when target_kl
-    // ends the update early: deterministic, if not what a lazy draw gives).
-    let orders: Vec<Vec<usize>> = (0..config.n_epochs).map(|_| permutation(n, rng)).collect();
     // A lone last sample would poison the extractor's batch norm (SB3's
     // Python module raises on it instead); it is left out of that epoch.
     let batch_norm = policy.has_batch_norm();
@@ -97,13 +158,19 @@ pub fn update(
             config.batch_size
         )));
     }
+    let recurrent = rollout.is_recurrent();
     let kind = policy.input_kind();
     let mut sum = StepStats::default();
     let (mut count, mut skipped) = (0u32, 0u32);
     let (mut waited, mut busy) = (0.0, 0.0);
     let decode = |idx: &[usize]| {
         let t = Instant::now();
-        (rollout.minibatch(idx, device, kind), t.elapsed().as_secs_f64())
+        let b = if recurrent {
+            rollout.sequence_minibatch(idx, device, kind).map(|b| Batch::Seq(Box::new(b)))
+        } else {
+            rollout.minibatch(idx, device, kind).map(Batch::Flat)
+        };
+        (b, t.elapsed().as_secs_f64())
     };
     std::thread::scope(|s| -> Result<()> {
         let mut decoded: Box<dyn Iterator<Item = _>> = match decoding {
@@ -122,7 +189,11 @@ pub fn update(
             let Some((mb, took)) = decoded.next() else { return Ok(()) };
             waited += t.elapsed().as_secs_f64();
             busy += took;
-            let s = match step(policy, adam, &params, &mb?, config, clip)? {
+            let stepped = match mb? {
+                Batch::Flat(mb) => step(policy, adam, &params, &mb, config, clip)?,
+                Batch::Seq(smb) => step_sequences(policy, adam, &params, &smb, config, clip)?,
+            };
+            let s = match stepped {
                 Stepped::Took(s) => s,
                 Stepped::NonFinite => {
                     skipped += 1;
@@ -173,7 +244,13 @@ mod tests {
     /// 40 steps of 36x36 masks, with rewards, actions and behaviour values.
     fn rollout() -> Rollout {
         let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 36);
-        let steps: Vec<Step> = (0..40u32)
+        let mut r = Rollout::new(spec);
+        r.add_stream(&rollout_steps(), 0.0, &mut Carry::default(), 0.99, 0.95).unwrap();
+        r
+    }
+
+    fn rollout_steps() -> Vec<Step> {
+        (0..40u32)
             .map(|i| {
                 let m: Vec<u8> = (0..36 * 36u32).map(|p| ((p / 36 + p % 36 + i) / 7 % 13) as u8).collect();
                 Step {
@@ -186,10 +263,7 @@ mod tests {
                     ..Step::default()
                 }
             })
-            .collect();
-        let mut r = Rollout::new(spec);
-        r.add_stream(&steps, 0.0, &mut Carry::default(), 0.99, 0.95).unwrap();
-        r
+            .collect()
     }
 
     fn run(r: &Rollout, decoding: Decoding) -> Result<(UpdateStats, Vec<(String, Tensor)>)> {
@@ -251,6 +325,38 @@ mod tests {
         let one = PpoConfig { batch_size: 1, ..config };
         let err = update(&policy, &mut adam, &r, &one, 0, &mut SplitMix64(5), Device::Cpu, Decoding::Inline);
         assert!(err.unwrap_err().to_string().contains("at least 2 samples"));
+    }
+
+    /// A recurrent rollout trains on sequence minibatches, its splits drawn
+    /// from the generator: the same either way of decoding, and given splits
+    /// are checked.
+    #[test]
+    fn recurrent_updates_decode_ahead_as_inline_and_check_their_splits() {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 36).with_lstm(8);
+        let mut r = Rollout::new(spec.clone());
+        let mut steps: Vec<Step> = rollout_steps().into_iter().map(|s| Step { policy_version: 1, ..s }).collect();
+        steps[17].episode_start = true;
+        r.add_stream(&steps[..25], 0.0, &mut Carry::default(), 0.99, 0.95).unwrap();
+        r.add_stream(&steps[25..], 0.0, &mut Carry::default(), 0.99, 0.95).unwrap();
+        let behaviour = Policy::new(spec.clone(), Device::Cpu, 3).unwrap();
+        r.replay_states(&|_| Some(&behaviour), Device::Cpu).unwrap();
+        let config = PpoConfig { batch_size: 8, n_epochs: 2, ..PpoConfig::default() };
+        let train = |decoding| {
+            let policy = Policy::new(spec.clone(), Device::Cpu, 3).unwrap();
+            let mut adam = Adam::new(1e-3);
+            let stats = update(&policy, &mut adam, &r, &config, 0, &mut SplitMix64(5), Device::Cpu, decoding).unwrap();
+            (stats, trainable(&policy))
+        };
+        let ((inline, a), (ahead, b)) = (train(Decoding::Inline), train(Decoding::Ahead));
+        assert_eq!(inline.gradient_steps, 10, "2 epochs of 5 minibatches");
+        assert_eq!(inline.mean, ahead.mean);
+        assert!(a.iter().zip(&b).all(|((_, x), (_, y))| x.equal(y)));
+        let policy = Policy::new(spec, Device::Cpu, 3).unwrap();
+        let mut adam = Adam::new(1e-3);
+        for bad in [&[1usize][..], &[1, 40]] {
+            let e = update_recurrent(&policy, &mut adam, &r, &config, 0, bad, Device::Cpu, Decoding::Inline);
+            assert!(e.is_err(), "{bad:?}");
+        }
     }
 
     #[test]

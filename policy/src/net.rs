@@ -54,6 +54,11 @@ impl Seeder {
         Ok((q * gain).f_contiguous()?.f_view(dims)?)
     }
 
+    /// `n` draws from U(-k, k).
+    fn uniform_in(&mut self, n: usize, k: f64) -> Vec<f32> {
+        (0..n).map(|_| ((2.0 * self.uniform() - 1.0) * k) as f32).collect()
+    }
+
     /// Overwrites `weight` with an orthogonal draw. (tch's own
     /// `Init::Orthogonal` also returns the flattened matrix for conv weights
     /// without reshaping it back.)
@@ -215,6 +220,106 @@ impl Head {
     }
 }
 
+/// sb3-contrib's `lstm_actor` (`torch.nn.LSTM`, one layer, PyTorch's gate
+/// order i, f, g, o), shared by actor and critic: the value head reads its
+/// output detached, so only the policy loss trains it and the extractor
+/// (`shared_lstm = True`: "only the actor gradient is used").
+struct Lstm {
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
+}
+
+impl Lstm {
+    /// PyTorch's LSTM initialisation, U(-1/sqrt(H), 1/sqrt(H)) for every
+    /// weight and bias (sb3-contrib leaves it so: its orthogonal init skips
+    /// the LSTM), from the policy's own seeded generator.
+    fn new(p: nn::Path, inputs: i64, hidden: i64, seeder: &mut Seeder) -> Result<Self> {
+        let k = 1.0 / (hidden as f64).sqrt();
+        let mut var = |name: &str, dims: &[i64]| -> Result<Tensor> {
+            let mut t = p.zeros(name, dims);
+            let n: i64 = dims.iter().product();
+            let init = Tensor::from_slice(&seeder.uniform_in(n as usize, k)).f_view(dims)?.f_to_device(t.device())?;
+            tch::no_grad(|| t.f_copy_(&init))?;
+            Ok(t)
+        };
+        Ok(Self {
+            w_ih: var("weight_ih_l0", &[4 * hidden, inputs])?,
+            w_hh: var("weight_hh_l0", &[4 * hidden, hidden])?,
+            b_ih: var("bias_ih_l0", &[4 * hidden])?,
+            b_hh: var("bias_hh_l0", &[4 * hidden])?,
+        })
+    }
+
+    /// `x`: `[n_seq, T, inputs]`; `starts`: `[n_seq, T]` (1.0 where a step
+    /// begins an episode: the state entering it is zeroed, as sb3-contrib's
+    /// `_process_sequence` multiplies it by `1 - episode_start`). Returns the
+    /// outputs `[n_seq, T, H]` and the state after the last step.
+    fn forward(&self, x: &Tensor, state: &LstmState, starts: &Tensor) -> (Tensor, LstmState) {
+        let t_len = x.size()[1];
+        // The input half of every step's gates in one matmul, as torch's
+        // own LSTM computes it.
+        let xg = x.linear(&self.w_ih, Some(&self.b_ih));
+        let keep = (-starts.to_kind(Kind::Float) + 1.0).unsqueeze(-1);
+        let (mut h, mut c) = (state.h.shallow_clone(), state.c.shallow_clone());
+        let mut out = Vec::with_capacity(t_len as usize);
+        for t in 0..t_len {
+            let k = keep.select(1, t);
+            let (h_in, c_in) = (&h * &k, &c * &k);
+            let gates = xg.select(1, t) + h_in.linear(&self.w_hh, Some(&self.b_hh));
+            let g = gates.chunk(4, -1);
+            c = g[1].sigmoid() * c_in + g[0].sigmoid() * g[2].tanh();
+            h = g[3].sigmoid() * c.tanh();
+            out.push(h.shallow_clone());
+        }
+        (Tensor::stack(&out, 1), LstmState { h, c })
+    }
+}
+
+/// The LSTM state of a batch of environments (or sequences): `h` and `c`,
+/// `[N, lstm_hidden]` each, float32.
+#[derive(Debug)]
+pub struct LstmState {
+    /// The hidden state.
+    pub h: Tensor,
+    /// The cell state.
+    pub c: Tensor,
+}
+
+impl LstmState {
+    /// The zero state of `n` environments (sb3-contrib's initial state).
+    pub fn zeros(n: i64, hidden: i64, device: Device) -> Self {
+        let z = || Tensor::zeros([n, hidden], (Kind::Float, device));
+        Self { h: z(), c: z() }
+    }
+
+    /// A state from flat rows (`n` rows of `hidden` floats each for h and c).
+    pub fn from_rows(h: &[f32], c: &[f32], hidden: usize, device: Device) -> Result<Self> {
+        if h.len() != c.len() || hidden == 0 || !h.len().is_multiple_of(hidden) {
+            return Err(Error::Obs(format!(
+                "an LSTM state of {} and {} floats is not whole rows of {hidden}",
+                h.len(),
+                c.len()
+            )));
+        }
+        let n = (h.len() / hidden) as i64;
+        let t = |v: &[f32]| Tensor::from_slice(v).view([n, hidden as i64]).to_device(device);
+        Ok(Self { h: t(h), c: t(c) })
+    }
+
+    /// Rows of h and c as flat host vectors (for the wire).
+    pub fn to_rows(&self) -> Result<(Vec<f32>, Vec<f32>)> {
+        let v = |t: &Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1));
+        Ok((v(&self.h)?, v(&self.c)?))
+    }
+
+    /// A copy cut off from any graph.
+    pub fn detach(&self) -> Self {
+        Self { h: self.h.detach(), c: self.c.detach() }
+    }
+}
+
 /// Logits and values of a batch.
 #[derive(Debug)]
 pub struct PolicyOutput {
@@ -237,6 +342,7 @@ pub struct Policy {
     vf: Head,
     action_net: nn::Linear,
     value_net: nn::Linear,
+    lstm: Option<Lstm>,
 }
 
 impl std::fmt::Debug for Policy {
@@ -258,13 +364,18 @@ impl Policy {
             Representation::Vector => (None, i64::from(spec.obs_dim)),
             _ => (Some(Cnn::new(&root, &spec, seeder)?), i64::from(spec.features)),
         };
+        // The heads read the LSTM's output when there is one.
+        let (lstm, inputs) = match spec.lstm_hidden {
+            0 => (None, inputs),
+            h => (Some(Lstm::new(&root / "lstm_actor", inputs, i64::from(h), seeder)?), i64::from(h)),
+        };
         let mlp = &root / "mlp_extractor";
         let pi = Head::new(&mlp / "policy_net", inputs, width, seeder)?;
         let vf = Head::new(&mlp / "value_net", inputs, width, seeder)?;
         // SB3 gains: 0.01 for the action head (near-uniform start), 1 for value.
         let action_net = linear(&root / "action_net", width, i64::from(spec.num_actions), 0.01, seeder)?;
         let value_net = linear(&root / "value_net", width, 1, 1.0, seeder)?;
-        Ok(Self { spec, precision: Precision::F32, low: Vec::new(), vs, cnn, pi, vf, action_net, value_net })
+        Ok(Self { spec, precision: Precision::F32, low: Vec::new(), vs, cnn, pi, vf, action_net, value_net, lstm })
     }
 
     /// Sets the arithmetic of the convolutional extractor (not saved with
@@ -378,14 +489,81 @@ impl Policy {
     /// images, `[N, obs_dim]` for vectors). `train` selects batch-norm mode:
     /// batch statistics (and running-stat updates) for PPO updates, running
     /// statistics for acting.
+    ///
+    /// A recurrent network starts every sample from the zero state here, as
+    /// the first step of an episode; [`Policy::forward_seq_t`] carries states.
     pub fn forward_t(&self, obs: &Tensor, train: bool) -> PolicyOutput {
-        let features = match &self.cnn {
+        let features = self.features_t(obs, train);
+        match &self.lstm {
+            None => self.heads(&features, &features),
+            Some(lstm) => {
+                let n = features.size()[0];
+                let state = LstmState::zeros(n, i64::from(self.spec.lstm_hidden), features.device());
+                let starts = Tensor::ones([n], (Kind::Float, features.device()));
+                self.recurrent_heads(lstm, &features, n, &state, &starts).0
+            }
+        }
+    }
+
+    /// The extractor's output: the CNN features, or the flattened vector.
+    fn features_t(&self, obs: &Tensor, train: bool) -> Tensor {
+        match &self.cnn {
             Some(cnn) => cnn.forward_t(obs, train, (!self.low.is_empty()).then_some(&self.low[..])),
             None => obs.flatten(1, -1),
-        };
-        let logits = self.pi.forward(&features).apply(&self.action_net);
-        let values = self.vf.forward(&features).apply(&self.value_net).squeeze_dim(-1);
+        }
+    }
+
+    fn heads(&self, latent_pi: &Tensor, latent_vf: &Tensor) -> PolicyOutput {
+        let logits = self.pi.forward(latent_pi).apply(&self.action_net);
+        let values = self.vf.forward(latent_vf).apply(&self.value_net).squeeze_dim(-1);
         PolicyOutput { logits, values }
+    }
+
+    /// Whether the network is recurrent (has an LSTM state).
+    pub fn is_recurrent(&self) -> bool {
+        self.lstm.is_some()
+    }
+
+    /// Forward pass over `n_seq` sequences of equal length `T`, as
+    /// sb3-contrib's `evaluate_actions` and `forward` run them: `obs` holds
+    /// `n_seq * T` samples sequence-major (sequence 0's T steps first),
+    /// `state` the states `[n_seq, H]` entering each sequence's first step,
+    /// `episode_starts` `[n_seq * T]` (1.0 zeroes the state entering that
+    /// step). Outputs are per sample in the same order; the state is the one
+    /// after each sequence's last step. The extractor's batch norm sees all
+    /// `n_seq * T` samples at once (padding included, as in sb3-contrib).
+    /// A feed-forward network ignores the state and gives it back.
+    pub fn forward_seq_t(
+        &self,
+        obs: &Tensor,
+        n_seq: i64,
+        state: &LstmState,
+        episode_starts: &Tensor,
+        train: bool,
+    ) -> (PolicyOutput, LstmState) {
+        let features = self.features_t(obs, train);
+        match &self.lstm {
+            None => {
+                (self.heads(&features, &features), LstmState { h: state.h.shallow_clone(), c: state.c.shallow_clone() })
+            }
+            Some(lstm) => self.recurrent_heads(lstm, &features, n_seq, state, episode_starts),
+        }
+    }
+
+    fn recurrent_heads(
+        &self,
+        lstm: &Lstm,
+        features: &Tensor,
+        n_seq: i64,
+        state: &LstmState,
+        starts: &Tensor,
+    ) -> (PolicyOutput, LstmState) {
+        let f = features.size()[1];
+        let x = features.view([n_seq, -1, f]);
+        let (out, state) = lstm.forward(&x, state, &starts.view([n_seq, -1]));
+        let latent_pi = out.flatten(0, 1);
+        // shared_lstm: the critic reads the actor's LSTM output, detached.
+        (self.heads(&latent_pi, &latent_pi.detach()), state)
     }
 
     /// Picks actions for a batch in eval mode without gradients: argmax when
@@ -526,5 +704,84 @@ mod tests {
         let (name, now) = &p.low_precision_copies()[0];
         assert!(!now.equal(&before), "the copy must follow the loaded weights");
         assert!(now.equal(&p.var_store().variables()[name].to_kind(Kind::BFloat16)));
+    }
+
+    /// The LSTM under sb3-contrib's names, carried across steps: stepping
+    /// one observation at a time gives what one pass over the sequences
+    /// gives, an episode start zeroes the state entering it, and the value
+    /// loss trains neither the LSTM nor the extractor (shared_lstm).
+    #[test]
+    fn the_lstm_carries_state_resets_at_episode_starts_and_only_the_actor_trains_it() {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 36).with_lstm(16);
+        let p = Policy::new(spec, Device::Cpu, 3).expect("build");
+        let vars = p.var_store().variables();
+        for (name, dims) in [
+            ("lstm_actor.weight_ih_l0", vec![64, 128]),
+            ("lstm_actor.weight_hh_l0", vec![64, 16]),
+            ("lstm_actor.bias_ih_l0", vec![64]),
+            ("lstm_actor.bias_hh_l0", vec![64]),
+            ("mlp_extractor.policy_net.0.weight", vec![64, 16]),
+        ] {
+            assert_eq!(vars[name].size(), dims, "{name}");
+        }
+        assert!(f64::try_from(vars["lstm_actor.weight_hh_l0"].abs().max()).unwrap() <= 0.25, "U(-1/sqrt(16), ..)");
+        let (n_seq, t) = (2i64, 5i64);
+        let obs = Tensor::rand([n_seq * t, 1, 36, 36], (Kind::Float, Device::Cpu));
+        let state = LstmState {
+            h: Tensor::randn([n_seq, 16], (Kind::Float, Device::Cpu)) * 0.3,
+            c: Tensor::randn([n_seq, 16], (Kind::Float, Device::Cpu)) * 0.3,
+        };
+        // Sequence 1 starts an episode at its step 3.
+        let mut starts = vec![0f32; (n_seq * t) as usize];
+        starts[(t + 3) as usize] = 1.0;
+        let starts = Tensor::from_slice(&starts);
+        let (whole, last) = tch::no_grad(|| p.forward_seq_t(&obs, n_seq, &state, &starts, false));
+        let mut s = state.detach();
+        let mut stepped = Vec::new();
+        for i in 0..t {
+            let rows = Tensor::from_slice(&[i, t + i]);
+            let (out, next) = tch::no_grad(|| {
+                p.forward_seq_t(&obs.index_select(0, &rows), n_seq, &s, &starts.index_select(0, &rows), false)
+            });
+            stepped.push(out.logits);
+            s = next;
+        }
+        let stepped = Tensor::stack(&stepped, 1).view([n_seq * t, -1]);
+        assert!(whole.logits.allclose(&stepped, 1e-5, 1e-6, false));
+        assert!(last.h.allclose(&s.h, 1e-5, 1e-6, false) && last.c.allclose(&s.c, 1e-5, 1e-6, false));
+        // From its episode start on, sequence 1 is what a zero state gives.
+        let tail = Tensor::from_slice(&[t + 3, t + 4]);
+        let fresh = LstmState::zeros(1, 16, Device::Cpu);
+        let (restart, _) = tch::no_grad(|| {
+            p.forward_seq_t(&obs.index_select(0, &tail), 1, &fresh, &Tensor::from_slice(&[1f32, 0.]), false)
+        });
+        assert!(whole.logits.index_select(0, &tail).allclose(&restart.logits, 1e-5, 1e-6, false));
+        // ...and before it the carried state matters.
+        let head = Tensor::from_slice(&[t, t + 1]);
+        let (cold, _) = tch::no_grad(|| {
+            p.forward_seq_t(&obs.index_select(0, &head), 1, &fresh, &Tensor::from_slice(&[0f32, 0.]), false)
+        });
+        assert!(!whole.logits.index_select(0, &head).allclose(&cold.logits, 1e-4, 1e-5, false));
+        // forward_t is every sample's first step.
+        let (first, _) = tch::no_grad(|| {
+            p.forward_seq_t(
+                &obs,
+                n_seq * t,
+                &LstmState::zeros(n_seq * t, 16, Device::Cpu),
+                &Tensor::zeros([n_seq * t], (Kind::Float, Device::Cpu)),
+                false,
+            )
+        });
+        assert!(tch::no_grad(|| p.forward_t(&obs, false)).logits.allclose(&first.logits, 1e-6, 1e-7, false));
+        // The value loss reaches the value head only.
+        let (out, _) = p.forward_seq_t(&obs, n_seq, &state, &starts, true);
+        let names = ["lstm_actor.weight_ih_l0", "features_extractor.linear.0.weight", "value_net.weight"];
+        let inputs: Vec<Tensor> = names.iter().map(|n| vars[*n].shallow_clone()).collect();
+        let grads = Tensor::run_backward(&[out.values.sum(Kind::Float)], &inputs, false, true);
+        // (An input the loss does not reach gets an undefined gradient.)
+        let reached = |g: &Tensor| g.defined() && g.abs().sum(Kind::Float).double_value(&[]) > 0.0;
+        assert!(!reached(&grads[0]), "the value loss trains the LSTM");
+        assert!(!reached(&grads[1]), "the value loss trains the extractor");
+        assert!(reached(&grads[2]));
     }
 }

@@ -61,7 +61,15 @@ pub struct NetworkSpec {
     pub features: u32,
     /// Vector observation length (vectors only).
     pub obs_dim: u32,
+    /// Width of the LSTM between the features and the heads, shared by actor
+    /// and critic (sb3-contrib's `RecurrentActorCriticPolicy` with
+    /// `shared_lstm = True`; the thesis' RPPO agents: 64). 0: feed-forward.
+    #[serde(default)]
+    pub lstm_hidden: u32,
 }
+
+/// The widest LSTM a spec may ask for (the thesis' is 64).
+pub const MAX_LSTM_HIDDEN: u32 = 4096;
 
 /// The thesis action count (DESIGN.md section 5, "Actions").
 pub const THESIS_ACTIONS: u32 = 18;
@@ -80,6 +88,7 @@ impl NetworkSpec {
             head_width: if stacked { 128 } else { 64 },
             features: 128,
             obs_dim: 0,
+            lstm_hidden: 0,
         }
     }
 
@@ -94,7 +103,20 @@ impl NetworkSpec {
             head_width: 64,
             features: 0,
             obs_dim,
+            lstm_hidden: 0,
         }
+    }
+
+    /// The same network with an LSTM of `hidden` after the features (0:
+    /// without), as sb3-contrib's `RecurrentPPO` builds it.
+    pub fn with_lstm(mut self, hidden: u32) -> Self {
+        self.lstm_hidden = hidden;
+        self
+    }
+
+    /// Whether the network carries an LSTM state from step to step.
+    pub fn is_recurrent(&self) -> bool {
+        self.lstm_hidden > 0
     }
 
     /// The same network for another frame size.
@@ -123,6 +145,9 @@ impl NetworkSpec {
                 "num_actions {} and head_width {} must be positive",
                 self.num_actions, self.head_width
             ));
+        }
+        if self.lstm_hidden > MAX_LSTM_HIDDEN {
+            return bad(format!("an LSTM of {} is wider than {MAX_LSTM_HIDDEN}", self.lstm_hidden));
         }
         if self.representation == Representation::Vector {
             if self.obs_dim == 0 {
@@ -161,6 +186,7 @@ impl NetworkSpec {
             head_width: self.head_width,
             features: self.features,
             obs_dim: self.obs_dim,
+            lstm_hidden: self.lstm_hidden,
         }
     }
 
@@ -183,6 +209,7 @@ impl NetworkSpec {
             head_width: w.head_width,
             features: w.features,
             obs_dim: w.obs_dim,
+            lstm_hidden: w.lstm_hidden,
         };
         spec.validate()?;
         if spec.channels() != w.channels {
@@ -205,7 +232,9 @@ mod tests {
         let s = NetworkSpec::thesis(Representation::SsStack, 4);
         assert_eq!((s.channels(), s.head_width), (4, 128));
         assert_eq!(NetworkSpec::thesis(Representation::RgbSs, 4).channels(), 4);
-        for s in [s, NetworkSpec::thesis(Representation::Rgb, 1), NetworkSpec::mlp(4, 2)] {
+        let recurrent = NetworkSpec::thesis(Representation::Ss, 1).with_lstm(64);
+        assert!(recurrent.is_recurrent() && !s.is_recurrent());
+        for s in [s, NetworkSpec::thesis(Representation::Rgb, 1), NetworkSpec::mlp(4, 2), recurrent] {
             assert_eq!(NetworkSpec::from_wire(&s.to_wire()).expect("valid"), s);
         }
         let tiny = NetworkSpec::thesis(Representation::Ss, 1).with_frame(20, 20);
@@ -213,5 +242,6 @@ mod tests {
         let mut wire = NetworkSpec::thesis(Representation::Ss, 1).to_wire();
         wire.channels = 3;
         assert!(NetworkSpec::from_wire(&wire).is_err());
+        assert!(NetworkSpec::mlp(4, 2).with_lstm(MAX_LSTM_HIDDEN + 1).validate().is_err());
     }
 }

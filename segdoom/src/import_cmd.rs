@@ -260,6 +260,7 @@ fn infer_spec(
         head_width: int(head_width, "head width")?,
         features: int(features, "features")?,
         obs_dim: 0,
+        lstm_hidden: 0,
     };
     spec.validate()?;
     if let Some(n) = data.and_then(|d| d.get("action_space")).and_then(|a| a.get("n")).and_then(json_int)

@@ -3,7 +3,7 @@
 //! resume and config errors. Metrics are read back as other tools would:
 //! the CSV, and TensorBoard's own reader on the event files.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -71,6 +71,58 @@ fn cartpole_reaches_475_within_200k_steps() {
         &[run_dir.join("checkpoint/policy.safetensors").to_str().unwrap()],
     );
     assert!(keys.contains("action_net.weight") && keys.contains("mlp_extractor.value_net.2.bias"), "{keys}");
+}
+
+/// The best `rollout/ep_rew_mean` (SB3's mean return over the last 100
+/// episodes) a run reached, and the step it first did.
+fn best_return(run_dir: &Path) -> (f64, f64) {
+    let m = metrics(run_dir);
+    let steps = &m["time/total_timesteps"];
+    m["rollout/ep_rew_mean"]
+        .iter()
+        .zip(steps)
+        .filter_map(|(r, s)| Some((r.as_ref().copied()?, s.unwrap_or(0.0))))
+        .fold((0.0, 0.0), |best, (r, s)| if r > best.0 { (r, s) } else { best })
+}
+
+/// Issue 19: CartPole showing only the cart's position and the pole's angle
+/// (`obs_indices = [0, 2]`) needs memory to infer the velocities. The
+/// recurrent policy of the `cartpole-novel` preset (LSTM 64) balances it; the
+/// same preset without the LSTM, on the same seed and step budget, cannot.
+#[test]
+fn recurrent_ppo_balances_cartpole_without_velocities_where_feed_forward_cannot() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/cartpole-novel.toml"))
+        .expect("configs/cartpole-novel.toml");
+    assert!(preset.contains("lstm_hidden = 64") && preset.contains("obs_indices = [0, 2]"), "{preset}");
+    let ff_config = dir.path().join("ff.toml");
+    std::fs::write(&ff_config, preset.replace("lstm_hidden = 64", "lstm_hidden = 0")).unwrap();
+    let (rec_dir, ff_dir) = (dir.path().join("rec"), dir.path().join("ff"));
+    let started = std::time::Instant::now();
+    let out = segdoom(&["train", "--preset", "cartpole-novel", "--run-dir", rec_dir.to_str().unwrap()], dir.path());
+    assert!(out.status.success(), "{}", text(&out));
+    let rec_seconds = started.elapsed().as_secs_f64();
+    let out = segdoom(
+        &["train", "--config", ff_config.to_str().unwrap(), "--run", "novel-ff", "--run-dir", ff_dir.to_str().unwrap()],
+        dir.path(),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let (rec, rec_at) = best_return(&rec_dir);
+    let (ff, ff_at) = best_return(&ff_dir);
+    eprintln!(
+        "CartPole without velocities: recurrent best {rec:.1} (at {rec_at} steps, {rec_seconds:.0} s), \
+         feed-forward best {ff:.1} (at {ff_at} steps)"
+    );
+    let steps = |d: &Path| metrics(d)["time/total_timesteps"].iter().filter_map(|v| *v).fold(0.0, f64::max);
+    assert!(steps(&rec_dir) <= 300_000.0 && steps(&rec_dir) == steps(&ff_dir), "the same budget, at most 300k");
+    assert!(rec >= 300.0, "the recurrent policy's mean return over 100 episodes reached only {rec:.1}");
+    assert!(rec >= 2.0 * ff, "recurrent {rec:.1} is not twice feed-forward {ff:.1}");
+    // The checkpoint's LSTM loads into PyTorch under sb3-contrib's names.
+    let keys = python(
+        "import sys\nfrom safetensors.torch import load_file\nprint(' '.join(sorted(load_file(sys.argv[1]))))",
+        &[rec_dir.join("checkpoint/policy.safetensors").to_str().unwrap()],
+    );
+    assert!(keys.contains("lstm_actor.weight_hh_l0") && keys.contains("action_net.weight"), "{keys}");
 }
 
 #[test]

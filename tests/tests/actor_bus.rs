@@ -265,4 +265,121 @@ fn cartpole_through_the_actor_bootstraps_truncations() {
     // observation: set, and not just the value of the observation acted on.
     assert!(truncated.iter().all(|s| s.bootstrap_value != 0.0 && s.bootstrap_value != s.value));
     assert!(chunks.iter().all(|c| c.envs.iter().all(|e| e.last_vector_obs.len() == 4)));
+    assert!(
+        chunks.iter().all(|c| c.envs.iter().all(|e| e.lstm_hidden.is_empty() && e.lstm_cell.is_empty())),
+        "a feed-forward run's chunks carry no LSTM state"
+    );
+}
+
+/// A recurrent actor on CartPole's positions (`obs_indices = [0, 2]`): each
+/// chunk carries, per env, the LSTM state before its first step there (un-
+/// reset), and replaying the acting weights from it through the steps'
+/// episode starts gives every step's log-prob and value, the next chunk's
+/// state, and the chunk's last value: what the learner rebuilds.
+#[test]
+fn recurrent_cartpole_chunks_carry_each_envs_start_state() {
+    use segdoom_policy::LstmState;
+    use tch::{Device, Kind, Tensor};
+    const H: usize = 8;
+    let run = RunId::new("t-cartpole-lstm").unwrap();
+    let (actor_session, test) = sessions();
+    let (chunks, _c) = collect::<RolloutChunk>(&test, keys::rollout_all(&run).unwrap());
+    let gym = GymConfig { max_episode_steps: Some(12), obs_indices: Some(vec![0, 2]), ..GymConfig::new("CartPole-v1") };
+    let config = ActorConfig {
+        run: run.to_string(),
+        id: Some("cp".into()),
+        envs: 2,
+        chunk_steps: 16,
+        weights_query_ms: 100,
+        seed: 5,
+        lstm_hidden: H as u32,
+        env: EnvConfig::Gym(gym),
+        ..ActorConfig::default()
+    };
+    let spec = config.spec().unwrap();
+    assert_eq!(spec, NetworkSpec::mlp(2, 2).with_lstm(H as u32), "obs_indices sets obs_dim");
+    let report = run_actor(config, actor_session, 80).join().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let chunks = chunks.lock().unwrap();
+    assert_eq!(chunks.len() as u64, report.chunks);
+    assert!(chunks.len() >= 5, "{} chunks", chunks.len());
+    let limits = segdoom_codec::check::Limits {
+        run: run.to_string(),
+        spec: spec.to_wire(),
+        max_classes: 256,
+        max_envs: 64,
+        max_steps: 1 << 16,
+        max_bytes: 1 << 24,
+    };
+    for c in chunks.iter() {
+        segdoom_codec::check::check_chunk(&c.encode_to_vec(), "cp", &limits, &mut Vec::new()).expect("a valid chunk");
+    }
+    let ff = segdoom_codec::check::Limits { spec: NetworkSpec::mlp(2, 2).to_wire(), ..limits.clone() };
+    assert!(segdoom_codec::check::check_chunk(&chunks[0].encode_to_vec(), "cp", &ff, &mut Vec::new()).is_err());
+    assert!(
+        chunks[0].envs.iter().all(|e| e.lstm_hidden.iter().chain(&e.lstm_cell).all(|&v| v == 0.0)),
+        "zero at first"
+    );
+    assert!(
+        chunks[1..].iter().any(|c| c.envs.iter().any(|e| e.lstm_hidden.iter().any(|&v| v != 0.0))),
+        "later chunks start from the state the env reached"
+    );
+    // The actor acted with its seeded network throughout (no learner).
+    let policy = Policy::new(spec, Device::Cpu, 5).unwrap();
+    let step = |x: &[f32], state: &LstmState, start: bool| {
+        let x = Tensor::from_slice(x).view([1, 2]);
+        let flag = Tensor::from_slice(&[if start { 1.0f32 } else { 0.0 }]);
+        tch::no_grad(|| policy.forward_seq_t(&x, 1, state, &flag, false))
+    };
+    let close = |a: f32, b: f32| (a - b).abs() < 1e-4;
+    let (mut starts, mut replayed) = (0, 0);
+    for (k, c) in chunks.iter().enumerate() {
+        for e in &c.envs {
+            let mut state = LstmState::from_rows(&e.lstm_hidden, &e.lstm_cell, H, Device::Cpu).unwrap();
+            for s in &e.steps {
+                assert_eq!(s.vector_obs.len(), 2, "two positions kept");
+                starts += usize::from(s.episode_start);
+                let (out, next) = step(&s.vector_obs, &state, s.episode_start);
+                let log_p = Vec::<f32>::try_from(out.logits.log_softmax(-1, Kind::Float).flatten(0, -1)).unwrap();
+                let value = f32::try_from(out.values.flatten(0, -1).get(0)).unwrap();
+                assert!(close(log_p[s.action as usize], s.log_prob), "chunk {k} env {}: log-prob", e.env_index);
+                assert!(close(value, s.value), "chunk {k} env {}: value", e.env_index);
+                state = next;
+                replayed += 1;
+            }
+            let Some(n) = chunks.get(k + 1).map(|n| &n.envs[e.env_index as usize]) else { continue };
+            let (h, c) = state.to_rows().unwrap();
+            assert!(
+                h.iter().zip(&n.lstm_hidden).chain(c.iter().zip(&n.lstm_cell)).all(|(&a, &b)| close(a, b)),
+                "chunk {k} env {}: the next chunk starts where this one ended",
+                e.env_index
+            );
+            if let Some(first) = n.steps.first() {
+                let v = f32::try_from(step(&e.last_vector_obs, &state, first.episode_start).0.values.get(0)).unwrap();
+                assert!(close(v, e.last_value), "chunk {k} env {}: last value", e.env_index);
+                assert!(close(first.value, e.last_value));
+            }
+        }
+    }
+    assert_eq!(replayed, report.steps as usize);
+    assert!(starts >= 2 * 6, "12-step episodes start inside chunks: {starts}");
+    // The bytes the state adds on the wire (H = 8 here; the presets' 64:
+    // segdoom-actor's `lstm_state_wire_bytes`).
+    let with: usize = chunks.iter().map(|c| c.encoded_len()).sum();
+    let without: usize = chunks
+        .iter()
+        .map(|c| {
+            let mut c = c.clone();
+            for e in &mut c.envs {
+                e.lstm_hidden.clear();
+                e.lstm_cell.clear();
+            }
+            c.encoded_len()
+        })
+        .sum();
+    println!(
+        "cartpole, lstm {H}, chunk_steps 16: {:.1} B/step with the state, {:.1} without",
+        with as f64 / replayed as f64,
+        without as f64 / replayed as f64
+    );
 }

@@ -54,3 +54,41 @@ fn vizdoom_gymnasium_envs_give_rgb_screens() {
     let err = GymEnv::from_config(&bad).err().expect("no such key");
     assert!(err.to_string().contains("obs_key"), "{err}");
 }
+
+#[test]
+fn obs_indices_keep_the_listed_positions_and_bad_ones_are_config_errors() {
+    use segdoom_actor::env::{EnvConfig, GymRunner};
+    use segdoom_actor::gym::{GymConfig, ObsKind};
+    let novel =
+        GymConfig { obs_indices: Some(vec![0, 2]), max_episode_steps: Some(5), ..GymConfig::new("CartPole-v1") };
+    let mut full = GymEnv::make("CartPole-v1").unwrap();
+    let mut kept = GymEnv::from_config(&novel).unwrap();
+    assert_eq!((kept.obs_kind(), kept.obs_dim()), (ObsKind::Vector(2), 2));
+    let (a, b) = (full.reset(Some(3)).unwrap(), kept.reset(Some(3)).unwrap());
+    assert_eq!(b.vector(), &[a.vector()[0], a.vector()[2]], "cart position and pole angle");
+    let (a, b) = (full.step(1).unwrap(), kept.step(1).unwrap());
+    assert_eq!(b.obs.vector(), &[a.obs.vector()[0], a.obs.vector()[2]]);
+    // The network follows, and final observations are cut too.
+    assert_eq!(EnvConfig::Gym(novel.clone()).spec().unwrap(), segdoom_policy::NetworkSpec::mlp(2, 2));
+    let mut runner = GymRunner::start(&novel, 1).unwrap();
+    assert_eq!(runner.reset().unwrap().vector.len(), 2);
+    let mut finals = 0;
+    for _ in 0..12 {
+        let s = runner.step(0).unwrap();
+        assert_eq!(s.next.vector.len(), 2);
+        if let Some(f) = s.final_obs {
+            assert_eq!(f.vector.len(), 2);
+            finals += 1;
+        }
+    }
+    assert!(finals > 0, "5-step episodes are truncated, with final observations");
+    for (indices, says) in [
+        (vec![0, 4], "has 4, but observations have 4 values (indices 0 to 3)"),
+        (vec![], "empty"),
+        (vec![1, 1], "twice"),
+    ] {
+        let bad = GymConfig { obs_indices: Some(indices), ..GymConfig::new("CartPole-v1") };
+        let err = GymEnv::from_config(&bad).err().expect("a config error").to_string();
+        assert!(err.contains(says) && err.contains("obs_indices"), "{err}");
+    }
+}
