@@ -164,6 +164,40 @@ fn smoke_pipeline_leaves_every_table_and_figure() {
         }
     }
 
+    // --resume after an interruption in the last stage: every finished step
+    // is kept (training not touched), the unfinished one runs, the report is
+    // written again.
+    let checkpoint = out.join("runs/ss/config.toml");
+    let trained = std::fs::metadata(&checkpoint).unwrap().modified().unwrap();
+    std::fs::remove_file(out.join("logs/miou-map3.done")).unwrap();
+    std::fs::remove_file(out.join("segmenter/map3.json")).unwrap();
+    let o = Command::new("bash")
+        .arg(&script)
+        .args(["--budget", "smoke", "--out", out.to_str().unwrap(), "--resume"])
+        .env("SEGDOOM", env!("CARGO_BIN_EXE_segdoom"))
+        .env("SEGDOOM_MAPS", maps())
+        .output()
+        .unwrap();
+    let resumed = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "the resumed pipeline failed:\n{resumed}\n{}", logs_tail(&out));
+    for kept in ["train-ss", "train-rgb-ss", "dataset", "segmenter-train", "eval-ss-map2-rt", "bots-map1", "miou-map2"] {
+        assert!(resumed.contains(&format!("kept {kept} ")), "--resume ran {kept} again:\n{resumed}");
+    }
+    assert!(!resumed.contains("kept miou-map3 "), "--resume kept the step it had not finished:\n{resumed}");
+    assert!(out.join("segmenter/map3.json").is_file(), "--resume did not run the unfinished step");
+    assert_eq!(std::fs::metadata(&checkpoint).unwrap().modified().unwrap(), trained, "--resume trained again");
+    let miou = csv(&report.join("tables/miou.csv"));
+    assert_eq!(find(&miou, &[("map", "map3"), ("source", "ours")])["status"], "ok");
+    // A finished run is not the budget it is resumed as.
+    let o = Command::new("bash")
+        .arg(&script)
+        .args(["--budget", "short", "--out", out.to_str().unwrap(), "--resume"])
+        .env("SEGDOOM", env!("CARGO_BIN_EXE_segdoom"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is a 'smoke' run"));
+
     // Last, so a slow run still shows whether everything else holds.
     let limit = std::env::var("SEGDOOM_REPRODUCE_SMOKE_LIMIT_S").ok().and_then(|s| s.parse().ok()).unwrap_or(LIMIT_S);
     assert!(seconds <= limit, "the smoke budget took {seconds:.0} s, over its {limit:.0} s");
