@@ -20,11 +20,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
 
-use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
 use segdoom_learner::buffer::{Carry, KnownState, Rollout};
 use segdoom_learner::ppo::PpoConfig;
 use segdoom_learner::update::{Decoding, update_recurrent};
@@ -34,38 +35,7 @@ use segdoom_proto::v1::Step;
 use segdoom_torchkit::adam::Adam;
 use tch::{Device, Kind, Tensor};
 
-fn unit(rng: &mut SplitMix64) -> f32 {
-    (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-}
-
-/// `n_envs` streams of `n_steps`; env e's episode ends after step 5 + 4e.
-fn streams(spec: &NetworkSpec, n_envs: usize, n_steps: usize, rng: &mut SplitMix64) -> Vec<Vec<Step>> {
-    (0..n_envs)
-        .map(|e| {
-            (0..n_steps)
-                .map(|t| {
-                    let mut s = Step {
-                        reward: unit(rng) * 2.0 - 0.5,
-                        terminated: t == 5 + 4 * e,
-                        episode_start: t == 0 || t == 6 + 4 * e,
-                        policy_version: 1,
-                        ..Step::default()
-                    };
-                    if spec.representation == Representation::Vector {
-                        s.vector_obs = (0..spec.obs_dim).map(|_| unit(rng) * 2.0 - 1.0).collect();
-                    } else {
-                        let (h, w) = (spec.height, spec.width);
-                        let mask: Vec<u8> = (0..h * w)
-                            .map(|p| (((p / w) / 6 * 7 + (p % w) / 8 + (t as u32) * 3 + e as u32) % 13) as u8)
-                            .collect();
-                        s.frames = vec![encode_mask(MaskCodec::Segv1, &mask, MaskShape::new(h, w), 13).unwrap()];
-                    }
-                    s
-                })
-                .collect()
-        })
-        .collect()
-}
+use common::{feeds_batch_norm, same_training_outputs, streams};
 
 fn rows(t: &Tensor) -> Vec<f32> {
     Vec::try_from(t.flatten(0, -1)).unwrap()
@@ -91,7 +61,7 @@ fn check(spec: NetworkSpec, config: PpoConfig, splits: &[usize], dir: &Path, nam
     });
     let weights = dir.join(format!("{name}-w.safetensors"));
     policy.save(&weights).unwrap();
-    let mut steps = streams(&spec, n_envs, n_steps, &mut rng);
+    let mut steps = streams(&spec, n_envs, n_steps, 1, &mut rng);
     let mut probe = Rollout::new(spec.clone());
     for s in &steps {
         probe.add_stream(s, 0.0, &mut Carry::default(), config.gamma, config.gae_lambda).unwrap();
@@ -240,54 +210,12 @@ fn check(spec: NetworkSpec, config: PpoConfig, splits: &[usize], dir: &Path, nam
         }
     }
     if !noise.is_empty() {
-        same_training_outputs(&policy, &theirs, &noise, &obs, name);
+        same_training_outputs(&policy, &theirs, &noise, &obs, name, "sb3-contrib");
     }
     eprintln!(
         "{name}: replay {replay_diff:e}, GAE {d_adv:e}, largest difference to sb3-contrib after {} gradient steps: {worst:e}",
         stats.gradient_steps
     );
-}
-
-/// As in `sb3_update.rs`: the batch-norm-fed biases compared by their effect
-/// on train-mode outputs (every sample from the zero state here).
-fn same_training_outputs(
-    policy: &Policy,
-    theirs: &HashMap<String, Tensor>,
-    noise: &HashMap<String, Tensor>,
-    obs: &Tensor,
-    name: &str,
-) {
-    let network = |biases: Option<&Policy>| {
-        let net = Policy::new(policy.spec().clone(), Device::Cpu, 7).unwrap();
-        let ours = policy.var_store().variables();
-        tch::no_grad(|| {
-            for (k, mut v) in net.var_store().variables() {
-                let from = if biases.is_some() && noise.contains_key(&k) { &ours[&k] } else { &theirs[&k] };
-                v.copy_(from);
-            }
-        });
-        net
-    };
-    let out = |p: &Policy| tch::no_grad(|| p.forward_t(obs, true));
-    let (sb3, mixed, ours) = (out(&network(None)), out(&network(Some(policy))), out(policy));
-    let diff = |x: &Tensor, y: &Tensor| f64::try_from((x - y).abs().max()).unwrap();
-    let scale = |y: &Tensor| f64::try_from(y.abs().max()).unwrap();
-    for (what, a, b, c) in
-        [("logits", &sb3.logits, &mixed.logits, &ours.logits), ("values", &sb3.values, &mixed.values, &ours.values)]
-    {
-        assert!(diff(a, b) <= 1e-6 * (1.0 + scale(a)), "{name}: the batch-norm-fed biases change the {what}");
-        let d = diff(a, c);
-        assert!(d <= 2e-5 + 1e-4 * scale(a), "{name}: train-mode {what} differ from sb3-contrib's by {d}");
-    }
-}
-
-/// A bias feeding a batch norm (`P.N.bias` where `P.(N+1).running_mean`
-/// exists): no true gradient, see `sb3_update.rs`.
-fn feeds_batch_norm(k: &str, vars: &HashMap<String, Tensor>) -> bool {
-    let Some((parent, index)) = k.strip_suffix(".bias").and_then(|layer| layer.rsplit_once('.')) else {
-        return false;
-    };
-    index.parse::<usize>().is_ok_and(|i| vars.contains_key(&format!("{parent}.{}.running_mean", i + 1)))
 }
 
 #[test]

@@ -8,11 +8,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stderr)]
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::Path;
 use std::process::Command;
 
-use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
 use segdoom_learner::buffer::{Carry, Rollout};
 use segdoom_learner::ppo::PpoConfig;
 use segdoom_learner::update::{Decoding, update};
@@ -21,38 +22,7 @@ use segdoom_proto::v1::Step;
 use segdoom_torchkit::adam::Adam;
 use tch::{Device, Kind, Tensor};
 
-fn unit(rng: &mut SplitMix64) -> f32 {
-    (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-}
-
-/// `n_envs` streams of `n_steps`; env e's episode ends after step 5 + 4e.
-fn streams(spec: &NetworkSpec, n_envs: usize, n_steps: usize, rng: &mut SplitMix64) -> Vec<Vec<Step>> {
-    (0..n_envs)
-        .map(|e| {
-            (0..n_steps)
-                .map(|t| {
-                    let mut s = Step {
-                        reward: unit(rng) * 2.0 - 0.5,
-                        terminated: t == 5 + 4 * e,
-                        episode_start: t == 0 || t == 6 + 4 * e,
-                        ..Step::default()
-                    };
-                    if spec.representation == Representation::Vector {
-                        s.vector_obs = (0..spec.obs_dim).map(|_| unit(rng) * 2.0 - 1.0).collect();
-                    } else {
-                        let (h, w) = (spec.height, spec.width);
-                        // Blocky masks, like real ones, with every class.
-                        let mask: Vec<u8> = (0..h * w)
-                            .map(|p| (((p / w) / 6 * 7 + (p % w) / 8 + (t as u32) * 3 + e as u32) % 13) as u8)
-                            .collect();
-                        s.frames = vec![encode_mask(MaskCodec::Segv1, &mask, MaskShape::new(h, w), 13).unwrap()];
-                    }
-                    s
-                })
-                .collect()
-        })
-        .collect()
-}
+use common::{feeds_batch_norm, same_training_outputs, streams};
 
 fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
     let (n_envs, n_steps) = (2usize, 16usize);
@@ -69,7 +39,7 @@ fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
     });
     let weights = dir.join(format!("{name}-w.safetensors"));
     policy.save(&weights).unwrap();
-    let mut steps = streams(&spec, n_envs, n_steps, &mut rng);
+    let mut steps = streams(&spec, n_envs, n_steps, 0, &mut rng);
     // Behaviour data as an actor would record it: the policy's own choices.
     let mut probe = Rollout::new(spec.clone());
     for s in &steps {
@@ -165,62 +135,9 @@ fn check(spec: NetworkSpec, config: PpoConfig, dir: &Path, name: &str) {
         }
     }
     if !noise.is_empty() {
-        same_training_outputs(&policy, &theirs, &noise, &obs, name);
+        same_training_outputs(&policy, &theirs, &noise, &obs, name, "SB3");
     }
     eprintln!("{name}: largest difference to SB3 after {} gradient steps: {worst:e}", stats.gradient_steps);
-}
-
-/// Compares the batch-norm-fed biases by their effect. SB3's updated network
-/// gives the same train-mode outputs (the mode the loss is defined in) with
-/// our values of those biases as with its own: they do not matter, so
-/// excluding them hides nothing. And our network's outputs equal SB3's. Eval
-/// mode is left out on purpose: there the running means hold the momentum-
-/// weighted bias noise of each side (values differed up to 0.3 of the
-/// tolerance in 20 runs, the noise itself up to 0.8).
-fn same_training_outputs(
-    policy: &Policy,
-    theirs: &HashMap<String, Tensor>,
-    noise: &HashMap<String, Tensor>,
-    obs: &Tensor,
-    name: &str,
-) {
-    let network = |biases: Option<&Policy>| {
-        let net = Policy::new(policy.spec().clone(), Device::Cpu, 7).unwrap();
-        let ours = policy.var_store().variables();
-        tch::no_grad(|| {
-            for (k, mut v) in net.var_store().variables() {
-                let from = if biases.is_some() && noise.contains_key(&k) { &ours[&k] } else { &theirs[&k] };
-                v.copy_(from);
-            }
-        });
-        net
-    };
-    // forward_t(.., true) moves running statistics: run each network once.
-    let out = |p: &Policy| tch::no_grad(|| p.forward_t(obs, true));
-    let (sb3, mixed, ours) = (out(&network(None)), out(&network(Some(policy))), out(policy));
-    let diff = |x: &Tensor, y: &Tensor| f64::try_from((x - y).abs().max()).unwrap();
-    let scale = |y: &Tensor| f64::try_from(y.abs().max()).unwrap();
-    for (what, a, b, c) in
-        [("logits", &sb3.logits, &mixed.logits, &ours.logits), ("values", &sb3.values, &mixed.values, &ours.values)]
-    {
-        // Only float rounding separates the first pair.
-        assert!(diff(a, b) <= 1e-6 * (1.0 + scale(a)), "{name}: the batch-norm-fed biases change the {what}");
-        let d = diff(a, c);
-        assert!(d <= 2e-5 + 1e-4 * scale(a), "{name}: train-mode {what} differ from SB3's by {d}");
-    }
-}
-
-/// A bias whose true gradient is zero: that of a layer feeding a batch norm
-/// (`P.N.bias` where `P.(N+1).running_mean` exists). In train mode the norm
-/// subtracts the batch mean, bias included, so the loss does not depend on it;
-/// its computed gradient is summation noise that Adam (eps 1e-5 in SB3's PPO)
-/// turns into steps of up to the learning rate, different in every
-/// implementation.
-fn feeds_batch_norm(k: &str, vars: &HashMap<String, Tensor>) -> bool {
-    let Some((parent, index)) = k.strip_suffix(".bias").and_then(|layer| layer.rsplit_once('.')) else {
-        return false;
-    };
-    index.parse::<usize>().is_ok_and(|i| vars.contains_key(&format!("{parent}.{}.running_mean", i + 1)))
 }
 
 #[test]
