@@ -15,7 +15,7 @@ use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
 use segdoom_actor::service::ActorConfig;
 use segdoom_common::bus::BusArgs;
 use segdoom_common::shutdown::Shutdown;
-use segdoom_eplog::write::{Images, LogWriter, WriterOptions, decode_frame};
+use segdoom_eplog::write::{Images, LogWriter, WriterOptions, decode_frame, default_image_workers};
 use segdoom_proto::v1::CaptureFrame;
 use serde::Serialize;
 use zenoh::Wait;
@@ -37,6 +37,15 @@ pub struct RecorderBenchArgs {
     /// Simulated actors publishing those frames at once to the recorder.
     #[arg(long, default_value_t = 8)]
     actors: u32,
+    /// Image workers of the writer, measured beside 0 (the images made inline
+    /// on the writer's thread) [default: the writer's default, one per core up to 2].
+    #[arg(long)]
+    image_workers: Option<usize>,
+    /// Times the writer alone writes the frames, inline and with workers in
+    /// turn, when its rate is measured: the best counts (more passes: less
+    /// noise from whatever else runs on the machine).
+    #[arg(long, default_value_t = 3)]
+    passes: u32,
     /// Print JSON instead of tables.
     #[arg(long)]
     json: bool,
@@ -53,11 +62,20 @@ struct SizeRow {
 #[derive(Debug, Serialize)]
 struct ThroughputRow {
     images: &'static str,
-    /// The writer alone on captured frames in memory (one core, no bus).
+    /// Threads making the viewer images (0: inline on the writer's thread).
+    image_workers: usize,
+    /// The writer alone on captured frames in memory (no bus).
     writer_messages_per_second: f64,
-    /// The recorder on the bus with the publishers on the same 2 cores.
+    /// CPU ms per message of the writer's own thread (the part that cannot
+    /// be spread over cores), and of the whole process (zstd's and the image
+    /// workers' threads too); not swayed by what else runs on the machine.
+    writer_thread_cpu_ms: Option<f64>,
+    process_cpu_ms: Option<f64>,
+    /// The recorder on the bus with the publishers on the same cores.
     messages_per_second: f64,
     megabytes_per_second: f64,
+    /// Messages the recorder dropped on the bus (its queue was full).
+    dropped: u64,
     demand_messages_per_second: f64,
     keeps_up: bool,
 }
@@ -104,15 +122,9 @@ fn capture(args: &RecorderBenchArgs) -> anyhow::Result<(Vec<Vec<u8>>, f64)> {
     Ok((frames, report.steps_per_second()))
 }
 
-/// The file size of `frames` written as a log, and the writer's messages/s
-/// on its own (no bus).
-fn mcap_bytes(
-    frames: &[Vec<u8>],
-    (images, image_every): (Images, u32),
-    strip_rgb: bool,
-    dir: &Path,
-) -> anyhow::Result<(u64, f64)> {
-    let options = WriterOptions { images, image_every, rotate_bytes: None, ..WriterOptions::default() };
+/// The file size of `frames` written as a log.
+fn mcap_bytes(frames: &[Vec<u8>], images: Images, strip_rgb: bool, dir: &Path) -> anyhow::Result<u64> {
+    let options = WriterOptions { images, rotate_bytes: None, ..WriterOptions::default() };
     let frames: Vec<Vec<u8>> = if strip_rgb {
         frames
             .iter()
@@ -125,17 +137,63 @@ fn mcap_bytes(
     } else {
         frames.to_vec()
     };
-    let started = Instant::now();
     let mut w = LogWriter::create(dir, "size", options)?;
     for (i, data) in frames.iter().enumerate() {
         w.write("segdoom/bench-recorder/capture/cap", i as u64, data)?;
     }
     let stats = w.finish()?;
-    let rate = frames.len() as f64 / started.elapsed().as_secs_f64().max(1e-9);
     let path = stats.files.first().context("no file")?;
     let n = std::fs::metadata(path)?.len();
     std::fs::remove_file(path)?;
-    Ok((n, rate))
+    Ok(n)
+}
+
+/// CPU seconds (user + system) of `/proc/<which>/stat` (`self`: the
+/// process, `thread-self`: this thread); `None` where there is no procfs.
+fn cpu_seconds(which: &str) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{which}/stat")).ok()?;
+    // Fields after the command name, which is in parentheses: utime, stime are the 12th and 13th.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let ticks = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    // USER_HZ: 100 on every Linux segdoom runs on.
+    Some(ticks / 100.0)
+}
+
+/// What the writer alone did (no bus): messages/s and CPU ms per message of
+/// its thread and of the process.
+struct WriterRun {
+    rate: f64,
+    thread_cpu_ms: Option<f64>,
+    process_cpu_ms: Option<f64>,
+}
+
+/// `frames` written into one file by the writer alone, finishing it included.
+fn writer_rate(
+    frames: &[Vec<u8>],
+    (images, image_every): (Images, u32),
+    image_workers: usize,
+    dir: &Path,
+) -> anyhow::Result<WriterRun> {
+    let options = WriterOptions { images, image_every, image_workers, rotate_bytes: None, ..WriterOptions::default() };
+    let (thread0, process0) = (cpu_seconds("thread-self"), cpu_seconds("self"));
+    let started = Instant::now();
+    let mut w = LogWriter::create(dir, "rate", options)?;
+    for (i, data) in frames.iter().enumerate() {
+        w.write("segdoom/bench-recorder/capture/cap", i as u64, data)?;
+    }
+    let stats = w.finish()?;
+    let n = frames.len() as f64;
+    let rate = n / started.elapsed().as_secs_f64().max(1e-9);
+    let per_message = |before: Option<f64>, which| Some((cpu_seconds(which)? - before?) * 1e3 / n);
+    let run = WriterRun {
+        rate,
+        thread_cpu_ms: per_message(thread0, "thread-self"),
+        process_cpu_ms: per_message(process0, "self"),
+    };
+    for f in &stats.files {
+        std::fs::remove_file(f)?;
+    }
+    Ok(run)
 }
 
 fn npz_sizes(frames: &[Vec<u8>], dir: &Path) -> anyhow::Result<(u64, u64)> {
@@ -169,16 +227,18 @@ fn npz_sizes(frames: &[Vec<u8>], dir: &Path) -> anyhow::Result<(u64, u64)> {
     Ok((v["ss_bytes"].as_u64().context("ss_bytes")?, v["rgb_ss_bytes"].as_u64().context("rgb_ss_bytes")?))
 }
 
-/// `actors` publishers send every frame at full speed to one recorder.
+/// `actors` publishers send every frame at full speed to one recorder:
+/// its messages/s, MB/s and the messages it dropped.
 fn throughput(
     frames: &[Vec<u8>],
     actors: u32,
     (images, image_every): (Images, u32),
+    image_workers: usize,
     dir: &Path,
-) -> anyhow::Result<(f64, f64)> {
+) -> anyhow::Result<(f64, f64, u64)> {
     let ep = segdoom_common::bus::free_loopback_endpoint()?;
     let rec_session = open(BusArgs::loopback(vec![ep.clone()], vec![]))?;
-    let options = WriterOptions { images, image_every, rotate_bytes: None, ..WriterOptions::default() };
+    let options = WriterOptions { images, image_every, image_workers, rotate_bytes: None, ..WriterOptions::default() };
     let writer = LogWriter::create(dir, "throughput", options)?;
     let total = frames.len() as u64 * u64::from(actors);
     let (_t, shutdown) = Shutdown::new();
@@ -219,10 +279,16 @@ fn throughput(
     for f in &report.written.files {
         let _ = std::fs::remove_file(f);
     }
-    if report.written.messages < total {
-        bail!("the recorder got {} of {total} messages", report.written.messages);
+    // A recorder that cannot keep up drops what its queue cannot hold: that
+    // is a result (counted), anything else missing is not.
+    if report.written.messages + report.dropped_queue_full < total {
+        bail!(
+            "the recorder got {} of {total} messages ({} dropped)",
+            report.written.messages,
+            report.dropped_queue_full
+        );
     }
-    Ok((report.messages_per_second(), report.megabytes_per_second()))
+    Ok((report.messages_per_second(), report.megabytes_per_second(), report.dropped_queue_full))
 }
 
 /// Runs the benchmark.
@@ -234,17 +300,9 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     tracing::info!(frames = frames.len(), seconds = format!("{:.1}", started.elapsed().as_secs_f64()), "captured");
     let n = frames.len() as f64;
     let (npz_ss, npz_rgb_ss) = npz_sizes(&frames, dir.path())?;
-    let (ss, _) = mcap_bytes(&frames, (Images::None, 1), true, dir.path())?;
-    let (rgb_ss, alone_none) = mcap_bytes(&frames, (Images::None, 1), false, dir.path())?;
-    let (viewer, alone_all) = mcap_bytes(&frames, (Images::All, 1), false, dir.path())?;
-    let (_, alone_all4) = mcap_bytes(&frames, (Images::All, 4), false, dir.path())?;
-    let (_, alone_ss) = mcap_bytes(&frames, (Images::Ss, 1), false, dir.path())?;
-    let alone = |name: &str| match name {
-        "all" => alone_all,
-        "all/4" => alone_all4,
-        "ss" => alone_ss,
-        _ => alone_none,
-    };
+    let ss = mcap_bytes(&frames, Images::None, true, dir.path())?;
+    let rgb_ss = mcap_bytes(&frames, Images::None, false, dir.path())?;
+    let viewer = mcap_bytes(&frames, Images::All, false, dir.path())?;
     let sizes = vec![
         SizeRow {
             content: "SS capture (no viewer images)",
@@ -267,20 +325,51 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     ];
     // What 8 actors like the one above publish, each at its full speed.
     let demand = actor_rate * f64::from(args.actors);
+    let pool = args.image_workers.unwrap_or_else(default_image_workers);
     let mut rows = Vec::new();
     for (name, images, every) in
         [("all", Images::All, 1), ("all/4", Images::All, 4), ("ss", Images::Ss, 1), ("none", Images::None, 1)]
     {
-        tracing::info!(actors = args.actors, images = name, "recorder throughput");
-        let (mps, mbps) = throughput(&frames, args.actors, (images, every), dir.path())?;
-        rows.push(ThroughputRow {
-            images: name,
-            writer_messages_per_second: alone(name),
-            messages_per_second: mps,
-            megabytes_per_second: mbps,
-            demand_messages_per_second: demand,
-            keeps_up: alone(name) >= demand,
-        });
+        // Without images there is nothing for workers to do: one row.
+        let workers: &[usize] = if images == Images::None || pool == 0 { &[0] } else { &[0, pool] };
+        // The best rate of the passes, and the least CPU (a pass that was
+        // preempted still used what it used, but its ticks are coarse).
+        let mut best: Vec<Option<WriterRun>> = workers.iter().map(|_| None).collect();
+        for _ in 0..args.passes.max(1) {
+            for (b, &image_workers) in best.iter_mut().zip(workers) {
+                let r = writer_rate(&frames, (images, every), image_workers, dir.path())?;
+                let min = |a: Option<f64>, b: Option<f64>| match (a, b) {
+                    (Some(a), Some(b)) => Some(a.min(b)),
+                    (a, b) => a.or(b),
+                };
+                *b = Some(match b.take() {
+                    None => r,
+                    Some(old) => WriterRun {
+                        rate: old.rate.max(r.rate),
+                        thread_cpu_ms: min(old.thread_cpu_ms, r.thread_cpu_ms),
+                        process_cpu_ms: min(old.process_cpu_ms, r.process_cpu_ms),
+                    },
+                });
+            }
+        }
+        for (run, &image_workers) in best.into_iter().zip(workers) {
+            let run = run.context("no pass")?;
+            let alone = run.rate;
+            tracing::info!(actors = args.actors, images = name, image_workers, "recorder throughput");
+            let (mps, mbps, dropped) = throughput(&frames, args.actors, (images, every), image_workers, dir.path())?;
+            rows.push(ThroughputRow {
+                images: name,
+                image_workers,
+                writer_messages_per_second: alone,
+                writer_thread_cpu_ms: run.thread_cpu_ms,
+                process_cpu_ms: run.process_cpu_ms,
+                messages_per_second: mps,
+                megabytes_per_second: mbps,
+                dropped,
+                demand_messages_per_second: demand,
+                keeps_up: alone >= demand,
+            });
+        }
     }
     if args.json {
         let doc = serde_json::json!({ "steps": frames.len(), "actor_capture_steps_per_second": actor_rate,
@@ -303,17 +392,41 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     }
     println!();
     println!("demand: {} actors x {actor_rate:.0} steps/s = {demand:.0} capture messages/s", args.actors);
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
+    let bus = format!("bus, {} publishers msg/s", args.actors);
     println!(
-        "{:<8} {:>18} {:>22} {:>12} {:>10}",
-        "images", "writer alone msg/s", "bus, 8 publishers msg/s", "bus MB/s", "keeps up"
+        "{:<8} {:>14} {:>18} {:>12} {:>10} {:>10} {:>10} {:>24} {:>10} {:>9}",
+        "images",
+        "image workers",
+        "writer alone msg/s",
+        "writer ms/msg",
+        "cpu ms/msg",
+        "demand",
+        "keeps up",
+        bus,
+        "bus MB/s",
+        "dropped"
     );
+    let ms = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
     for r in &rows {
+        let workers = if r.image_workers == 0 { "0 (inline)".to_string() } else { r.image_workers.to_string() };
         println!(
-            "{:<8} {:>18.0} {:>22.0} {:>12.1} {:>10}",
-            r.images, r.writer_messages_per_second, r.messages_per_second, r.megabytes_per_second, r.keeps_up
+            "{:<8} {:>14} {:>18.0} {:>12} {:>10} {:>10.0} {:>10} {:>24.0} {:>10.1} {:>9}",
+            r.images,
+            workers,
+            r.writer_messages_per_second,
+            ms(r.writer_thread_cpu_ms),
+            ms(r.process_cpu_ms),
+            r.demand_messages_per_second,
+            r.keeps_up,
+            r.messages_per_second,
+            r.megabytes_per_second,
+            r.dropped
         );
     }
-    println!("(all/4: viewer images for every 4th step; keeps up: the writer alone against the demand;");
-    println!(" on the bus the 8 publishers share the recorder's 2 cores)");
+    println!("(all/4: viewer images for every 4th step; image workers 0: made on the writer's thread, as before;");
+    println!(" writer ms/msg: CPU of the writer's own thread, cpu ms/msg: of all its threads (zstd's too);");
+    println!(" keeps up: the writer alone against the demand; on the bus the publishers share the recorder's");
+    println!(" {cores} cores, and dropped counts what did not fit its queue)");
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! `segdoom recorder`: a run's messages on the bus into MCAP files, written
-//! by one thread behind a queue bounded in bytes.
+//! by one thread behind a queue bounded in bytes (the viewer images are made
+//! on the writer's image workers, [`crate::write::WriterOptions::image_workers`]).
 //!
 //! - What is recorded: weights, episode summaries, captures and stats
 //!   ([`key_exprs`]); rollout chunks only when asked (`--rollouts`): they are
@@ -186,6 +187,8 @@ pub fn record(
 /// A write failed: the file ends at its last complete chunk, the recording
 /// stops.
 fn fail(writer: &mut LogWriter, report: &mut RecordReport, e: &Error) {
+    // Taken but not written (behind the failed one): dropped with the file's tail.
+    report.dropped_write_failed += writer.pending() as u64;
     let file = writer.abandon().or_else(|| writer.ended_file().map(std::path::Path::to_path_buf));
     report.write_errors += 1;
     report.failure = Some(e.to_string());
@@ -212,7 +215,10 @@ fn drain(
     let mut last_flush = Instant::now();
     let mut last_log = Instant::now();
     let mut dropped_logged = 0;
-    let arrived = |w: &LogWriter, r: &RecordReport| w.stats().messages + r.dropped_write_failed + rx.refused();
+    // Pending: taken by the writer, their images still being made.
+    let arrived = |w: &LogWriter, r: &RecordReport| {
+        w.stats().messages + w.pending() as u64 + r.dropped_write_failed + rx.refused()
+    };
     loop {
         if shutdown.is_triggered() || max_messages.is_some_and(|m| arrived(writer, &report) >= m) {
             // What is queued still goes in, for at most 2 s: the
@@ -222,16 +228,24 @@ fn drain(
             while Instant::now() < until
                 && let Ok((key, t, data)) = rx.recv_timeout(Duration::ZERO)
             {
-                write_one(writer, &mut report, &key, t, &data);
+                write_one(writer, &mut report, &key, t, data);
             }
             break;
         }
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok((key, t, data)) => {
                 first.get_or_insert_with(Instant::now);
-                write_one(writer, &mut report, &key, t, &data);
+                write_one(writer, &mut report, &key, t, data);
             }
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                // Nothing arrived for a while: what is pending goes in now,
+                // not when the next message or flush comes.
+                if report.failure.is_none()
+                    && let Err(e) = writer.drain()
+                {
+                    fail(writer, &mut report, &e);
+                }
+            }
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
         }
         if last_flush.elapsed() >= flush_every {
@@ -273,6 +287,12 @@ fn drain(
             }
         }
     }
+    // The pending messages are part of the recording's time.
+    if report.failure.is_none()
+        && let Err(e) = writer.drain()
+    {
+        fail(writer, &mut report, &e);
+    }
     report.seconds = first.map_or(0.0, |f| f.elapsed().as_secs_f64());
     report
 }
@@ -299,12 +319,12 @@ fn stats_message(id: &str, s: &WriteStats, r: &RecordReport, dropped_queue_full:
 
 /// Writes one message; skips (and counts) keys that carry no segdoom
 /// message; after a failed write, only counts.
-fn write_one(writer: &mut LogWriter, report: &mut RecordReport, key: &str, t: u64, data: &[u8]) {
+fn write_one(writer: &mut LogWriter, report: &mut RecordReport, key: &str, t: u64, data: Vec<u8>) {
     if report.failure.is_some() {
         report.dropped_write_failed += 1;
         return;
     }
-    match writer.write(key, t, data) {
+    match writer.write_vec(key, t, data) {
         Ok(()) => {}
         Err(Error::UnknownKey(k)) => {
             if report.skipped == 0 {

@@ -13,12 +13,19 @@
 //!   ([`LogWriter::abandon`]);
 //! - files rotate after `rotate_bytes` or `rotate_episodes` finished episodes;
 //! - metadata `segdoom` (run, config, map, git revision, policy versions seen,
-//!   message counts) is written when a file is finished.
+//!   message counts) is written when a file is finished;
+//! - the viewer images (decoding the frames, the mask's PNG) are made on a
+//!   few worker threads ([`WriterOptions::image_workers`]) while this thread
+//!   writes: the messages still go into the file in the order they were
+//!   given, each capture frame followed by its images, exactly as when they
+//!   are made inline, so files, chunks and rotation are the same either way.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap, VecDeque};
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
+use std::sync::{Arc, Mutex, PoisonError};
 
 use prost::Message;
 use segdoom_proto::foxglove::{CompressedImage, RawImage};
@@ -69,8 +76,21 @@ pub struct WriterOptions {
     pub image_every: u32,
     /// zstd level of chunks (1 keeps up with many actors; higher is smaller).
     pub zstd_level: u32,
+    /// Threads that make the viewer images while the writer writes (0: the
+    /// writer makes them itself, inline). The files are the same either way;
+    /// up to 16 messages per worker wait for their images.
+    pub image_workers: usize,
     /// Metadata written into every file (run, config, map...).
     pub metadata: BTreeMap<String, String>,
+}
+
+/// The most image workers [`default_image_workers`] picks: the writer's
+/// thread and mcap's zstd threads need the rest of the cores.
+pub const MAX_DEFAULT_IMAGE_WORKERS: usize = 2;
+
+/// Image workers by default: one per core, at most [`MAX_DEFAULT_IMAGE_WORKERS`].
+pub fn default_image_workers() -> usize {
+    std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get).min(MAX_DEFAULT_IMAGE_WORKERS)
 }
 
 impl Default for WriterOptions {
@@ -82,6 +102,7 @@ impl Default for WriterOptions {
             images: Images::All,
             image_every: 1,
             zstd_level: 1,
+            image_workers: default_image_workers(),
             metadata: BTreeMap::new(),
         }
     }
@@ -124,6 +145,133 @@ pub struct LogWriter {
     policy_versions: BTreeSet<u64>,
     stats: WriteStats,
     ended: Option<PathBuf>,
+    /// With image workers: messages taken but not yet written, oldest first.
+    pending: VecDeque<Pending>,
+    pool: Option<ImagePool>,
+}
+
+/// A viewer image message: topic, message type, encoded message.
+type ImageMessage = (String, &'static str, Vec<u8>);
+
+/// What writing a message needs beside its payload, worked out before it is
+/// written (inline or on an image worker).
+#[derive(Debug, Default)]
+struct Prepared {
+    ended_episode: bool,
+    policy_version: Option<u64>,
+    images: Vec<ImageMessage>,
+}
+
+/// A message taken by [`LogWriter::write`] and not yet written.
+struct Pending {
+    key: String,
+    kind: &'static str,
+    log_time_ns: u64,
+    payload: Arc<Vec<u8>>,
+    state: PendingState,
+}
+
+enum PendingState {
+    Ready(Prepared),
+    /// An image worker is on it.
+    Working(Receiver<Prepared>),
+}
+
+struct ImageJob {
+    key: String,
+    log_time_ns: u64,
+    payload: Arc<Vec<u8>>,
+    images: Images,
+    image_every: u32,
+    done: SyncSender<Prepared>,
+}
+
+/// The image workers, behind one bounded job queue.
+struct ImagePool {
+    jobs: Option<SyncSender<ImageJob>>,
+    workers: Vec<std::thread::JoinHandle<()>>,
+    /// The most messages in flight (bounds the memory they hold).
+    depth: usize,
+}
+
+impl ImagePool {
+    fn start(n: usize) -> Self {
+        // A few messages per worker in flight keep them busy while the writer
+        // waits on a chunk's compression; more would only hold memory.
+        let depth = n * 16;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<ImageJob>(depth);
+        let rx = Arc::new(Mutex::new(rx));
+        let mut workers = Vec::with_capacity(n);
+        for i in 0..n {
+            let rx = rx.clone();
+            let spawned = std::thread::Builder::new().name(format!("eplog-images-{i}")).spawn(move || {
+                loop {
+                    // The lock is held only to take a job, never while working.
+                    let job = rx.lock().unwrap_or_else(PoisonError::into_inner).recv();
+                    let Ok(job) = job else { break };
+                    // A frame that panics the codec (a bug) costs its images,
+                    // not the worker: the writer sees the job dropped.
+                    let prepared = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        prepare(&job.key, CAPTURE, job.log_time_ns, &job.payload, job.images, job.image_every)
+                    }));
+                    // The writer may have given up on it (abandon): nothing to do.
+                    if let Ok(p) = prepared {
+                        let _ = job.done.send(p);
+                    }
+                }
+            });
+            match spawned {
+                Ok(h) => workers.push(h),
+                Err(e) => tracing::warn!("cannot start an image worker ({e}): fewer of them"),
+            }
+        }
+        Self { jobs: (!workers.is_empty()).then_some(tx), workers, depth }
+    }
+
+    /// Hands `job` to a worker; gives it back when none is left to take it.
+    fn submit(&self, job: ImageJob) -> std::result::Result<(), ImageJob> {
+        match &self.jobs {
+            Some(tx) => tx.send(job).map_err(|e| e.0),
+            None => Err(job),
+        }
+    }
+}
+
+impl Drop for ImagePool {
+    fn drop(&mut self) {
+        // Closing the queue ends each worker once it is done with its job.
+        self.jobs = None;
+        for h in self.workers.drain(..) {
+            let _ = h.join();
+        }
+    }
+}
+
+const CAPTURE: &str = "segdoom.v1.CaptureFrame";
+
+/// Decodes what the writer needs of a message (episode end, policy version)
+/// and makes a capture frame's viewer images. A message that does not
+/// decode is written as it is, without images.
+fn prepare(key: &str, kind: &str, log_time_ns: u64, payload: &[u8], images: Images, image_every: u32) -> Prepared {
+    let mut out = Prepared::default();
+    match kind {
+        CAPTURE => {
+            if let Ok(frame) = CaptureFrame::decode(payload) {
+                out.ended_episode = frame.episode_end;
+                out.policy_version = Some(frame.policy_version);
+                if images != Images::None && frame.step.is_multiple_of(image_every.max(1)) {
+                    out.images = viewer_images(key, &frame, log_time_ns, images);
+                }
+            }
+        }
+        "segdoom.v1.PolicyWeights" => {
+            if let Ok(w) = PolicyWeights::decode(payload) {
+                out.policy_version = Some(w.version);
+            }
+        }
+        _ => {}
+    }
+    out
 }
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> Error + '_ {
@@ -158,13 +306,23 @@ impl LogWriter {
         Ok(Self {
             dir: dir.to_path_buf(),
             prefix: prefix.to_string(),
-            options,
             open: None,
             next_index: 0,
             policy_versions: BTreeSet::new(),
             stats: WriteStats::default(),
             ended: None,
+            pending: VecDeque::new(),
+            pool: (options.images != Images::None && options.image_workers > 0)
+                .then(|| ImagePool::start(options.image_workers)),
+            options,
         })
+    }
+
+    /// Messages taken by [`LogWriter::write`] whose images are still being
+    /// made: written by the next calls, [`LogWriter::drain`] or
+    /// [`LogWriter::flush`] (not yet in [`LogWriter::stats`]).
+    pub fn pending(&self) -> usize {
+        self.pending.len()
     }
 
     /// What has been written so far.
@@ -226,27 +384,93 @@ impl LogWriter {
     /// Keys that carry no segdoom message are an error (the caller counts
     /// and skips them); a capture frame that does not decode is still
     /// written, without its image messages.
+    ///
+    /// With image workers the message may be written by a later call (see
+    /// [`LogWriter::pending`]), so an error (a full disk) may be of an
+    /// earlier message; the messages after it stay pending.
     pub fn write(&mut self, key: &str, log_time_ns: u64, payload: &[u8]) -> Result<()> {
         let kind = message_type(key).ok_or_else(|| Error::UnknownKey(key.to_string()))?;
-        let images = self.options.images;
-        let mut ended_episode = false;
-        let mut image_msgs: Vec<(String, &'static str, Vec<u8>)> = Vec::new();
-        match kind {
-            "segdoom.v1.CaptureFrame" => {
-                if let Ok(frame) = CaptureFrame::decode(payload) {
-                    ended_episode = frame.episode_end;
-                    self.policy_versions.insert(frame.policy_version);
-                    if images != Images::None && frame.step.is_multiple_of(self.options.image_every.max(1)) {
-                        image_msgs = viewer_images(key, &frame, log_time_ns, images);
+        if self.pool.is_none() {
+            let prepared = prepare(key, kind, log_time_ns, payload, self.options.images, self.options.image_every);
+            return self.commit(key, kind, log_time_ns, payload, prepared);
+        }
+        self.take(key, kind, log_time_ns, Arc::new(payload.to_vec()))
+    }
+
+    /// [`LogWriter::write`] of a payload the caller owns (no copy for the
+    /// image workers).
+    pub fn write_vec(&mut self, key: &str, log_time_ns: u64, payload: Vec<u8>) -> Result<()> {
+        let kind = message_type(key).ok_or_else(|| Error::UnknownKey(key.to_string()))?;
+        if self.pool.is_none() {
+            let prepared = prepare(key, kind, log_time_ns, &payload, self.options.images, self.options.image_every);
+            return self.commit(key, kind, log_time_ns, &payload, prepared);
+        }
+        self.take(key, kind, log_time_ns, Arc::new(payload))
+    }
+
+    /// Queues a message behind those pending, a capture frame's images on a
+    /// worker, and writes whatever is ready at the front of the queue.
+    fn take(&mut self, key: &str, kind: &'static str, log_time_ns: u64, payload: Arc<Vec<u8>>) -> Result<()> {
+        let (images, image_every) = (self.options.images, self.options.image_every);
+        let Some(pool) = &self.pool else {
+            let prepared = prepare(key, kind, log_time_ns, &payload, images, image_every);
+            return self.commit(key, kind, log_time_ns, &payload, prepared);
+        };
+        let state = if kind == CAPTURE {
+            // A capacity of 1: the worker never waits to hand it over.
+            let (done, result) = std::sync::mpsc::sync_channel(1);
+            let job =
+                ImageJob { key: key.to_string(), log_time_ns, payload: payload.clone(), images, image_every, done };
+            match pool.submit(job) {
+                Ok(()) => PendingState::Working(result),
+                // No worker left (they could not start): made here instead.
+                Err(job) => PendingState::Ready(prepare(key, kind, log_time_ns, &job.payload, images, image_every)),
+            }
+        } else {
+            PendingState::Ready(prepare(key, kind, log_time_ns, &payload, images, image_every))
+        };
+        let depth = pool.depth;
+        self.pending.push_back(Pending { key: key.to_string(), kind, log_time_ns, payload, state });
+        self.write_ready(depth)
+    }
+
+    /// Writes the pending messages in order, waiting for their images until
+    /// at most `keep` are left, and then those already ready.
+    fn write_ready(&mut self, keep: usize) -> Result<()> {
+        loop {
+            let wait = self.pending.len() > keep;
+            let Some(head) = self.pending.front_mut() else { break };
+            let prepared = match &mut head.state {
+                PendingState::Ready(p) => std::mem::take(p),
+                PendingState::Working(rx) => {
+                    let got = if wait { rx.recv().map_err(|_| TryRecvError::Disconnected) } else { rx.try_recv() };
+                    match got {
+                        Ok(p) => p,
+                        Err(TryRecvError::Empty) => break,
+                        Err(TryRecvError::Disconnected) => {
+                            // The worker failed on it (a bug): the message
+                            // still goes in, without its images.
+                            tracing::warn!(key = head.key, "cannot make the viewer images of a message");
+                            prepare(&head.key, head.kind, head.log_time_ns, &head.payload, Images::None, 1)
+                        }
                     }
                 }
-            }
-            "segdoom.v1.PolicyWeights" => {
-                if let Ok(w) = PolicyWeights::decode(payload) {
-                    self.policy_versions.insert(w.version);
-                }
-            }
-            _ => {}
+            };
+            let Some(Pending { key, kind, log_time_ns, payload, .. }) = self.pending.pop_front() else { break };
+            self.commit(&key, kind, log_time_ns, &payload, prepared)?;
+        }
+        Ok(())
+    }
+
+    /// Writes every pending message (waiting for their images).
+    pub fn drain(&mut self) -> Result<()> {
+        self.write_ready(0)
+    }
+
+    /// Writes one message and its images, then rotates or flushes as due.
+    fn commit(&mut self, key: &str, kind: &'static str, log_time_ns: u64, payload: &[u8], p: Prepared) -> Result<()> {
+        if let Some(v) = p.policy_version {
+            self.policy_versions.insert(v);
         }
         let (chunk_bytes, rotate_bytes, rotate_episodes) =
             (self.options.chunk_bytes, self.options.rotate_bytes, self.options.rotate_episodes);
@@ -254,11 +478,11 @@ impl LogWriter {
         let channel = channel_for(file, key, kind)?;
         write_message(file, channel, log_time_ns, payload)?;
         *file.counts.entry(kind.to_string()).or_default() += 1;
-        for (topic, schema, data) in &image_msgs {
+        for (topic, schema, data) in &p.images {
             let channel = channel_for(file, topic, schema)?;
             write_message(file, channel, log_time_ns, data)?;
         }
-        if ended_episode {
+        if p.ended_episode {
             file.episodes += 1;
         }
         let flush = file.unflushed >= chunk_bytes;
@@ -266,17 +490,23 @@ impl LogWriter {
             rotate_bytes.is_some_and(|b| file.bytes >= b) || rotate_episodes.is_some_and(|n| file.episodes >= n);
         self.stats.messages += 1;
         self.stats.payload_bytes += payload.len() as u64;
-        self.stats.image_messages += image_msgs.len() as u64;
+        self.stats.image_messages += p.images.len() as u64;
         if rotate {
             self.finish_file()?;
         } else if flush {
-            self.flush()?;
+            self.flush_open()?;
         }
         Ok(())
     }
 
-    /// Closes the open chunk and flushes it to the file.
+    /// Writes the pending messages, closes the open chunk and flushes it to
+    /// the file.
     pub fn flush(&mut self) -> Result<()> {
+        self.drain()?;
+        self.flush_open()
+    }
+
+    fn flush_open(&mut self) -> Result<()> {
         if let Some(f) = self.open.as_mut() {
             flush_chunk(f)?;
         }
@@ -288,7 +518,10 @@ impl LogWriter {
     /// reads to there and no further (without a summary: readers say it
     /// ends early). Returns the file (counted in [`WriteStats::files`]), or
     /// `None` when none was open; a file with nothing readable is removed.
+    /// Pending messages are dropped with it: they came after the failure
+    /// (count them with [`LogWriter::pending`] first).
     pub fn abandon(&mut self) -> Option<PathBuf> {
+        self.pending.clear();
         let f = self.open.take()?;
         Some(self.cut(f))
     }
@@ -360,17 +593,37 @@ impl LogWriter {
         Ok(())
     }
 
-    /// Finishes the open file (summary, metadata, footer), if one is open;
-    /// the next message opens a new one. A failure ends the file at its last
-    /// complete chunk ([`LogWriter::abandon`]).
+    /// Writes the pending messages and finishes the open file (summary,
+    /// metadata, footer), if one is open; the next message opens a new one.
+    /// A failure to finish ends the file at its last complete chunk
+    /// ([`LogWriter::abandon`]); one to write a pending message is returned
+    /// with the file still open (abandon it).
     pub fn close(&mut self) -> Result<()> {
+        self.drain()?;
         self.finish_file()
     }
 
-    /// Finishes the open file (summary, metadata, footer) and returns the stats.
+    /// Writes the pending messages, finishes the open file (summary,
+    /// metadata, footer) and returns the stats. A failure ends the file at
+    /// its last complete chunk.
     pub fn finish(mut self) -> Result<WriteStats> {
+        if let Err(e) = self.drain() {
+            self.abandon();
+            return Err(e);
+        }
         self.finish_file()?;
         Ok(std::mem::take(&mut self.stats))
+    }
+}
+
+impl Drop for LogWriter {
+    fn drop(&mut self) {
+        // Dropped without finish: what was taken still goes in, as it would
+        // have when written inline (the open file's writer then finishes it
+        // as it is dropped).
+        if let Err(e) = self.drain() {
+            tracing::warn!("messages lost as the writer was dropped: {e}");
+        }
     }
 }
 
@@ -428,12 +681,7 @@ pub fn decode_frame(frame: &EncodedFrame) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-fn viewer_images(
-    key: &str,
-    frame: &CaptureFrame,
-    log_time: u64,
-    images: Images,
-) -> Vec<(String, &'static str, Vec<u8>)> {
+fn viewer_images(key: &str, frame: &CaptureFrame, log_time: u64, images: Images) -> Vec<ImageMessage> {
     let (rgb_topic, ss_topic) = image_topics(key);
     let mut out = Vec::new();
     let frame_id = format!("env{}", frame.env_index);
@@ -535,7 +783,9 @@ mod tests {
         for step in 0..8 {
             w.write("segdoom/r/capture/a", u64::from(step), &frame(step)).unwrap();
         }
-        // The episode ended at step 7: that file is finished, the next one opens on demand.
+        // The episode ended at step 7: that file is finished (once its images
+        // are made), the next one opens on demand.
+        w.drain().unwrap();
         assert!(w.current_path().is_none());
         w.write("segdoom/r/capture/a", 9, &frame(0)).unwrap();
         assert!(matches!(w.write("segdoom/r/nothing", 10, b""), Err(Error::UnknownKey(_))));
