@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use segdoom_policy::obs::preprocess;
-use segdoom_policy::{LstmState, NetworkSpec, Policy, Representation, SplitMix64};
+use segdoom_policy::{Inference, LstmState, NetworkSpec, Policy, Representation, SplitMix64};
 use segdoom_proto::v1::PolicyWeights;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -116,6 +116,12 @@ pub enum Acting {
     Network {
         /// The network, on its device.
         policy: Box<Policy>,
+        /// Its frozen float32 copy that every forward pass here runs
+        /// ([`Policy::inference`]: batch norm folded, heads fused), rebuilt
+        /// with each new weights.
+        frozen: Box<Inference>,
+        /// The factor of each input channel, as [`preprocess`] scales it.
+        scales: Vec<f32>,
         /// Its version (0 = the seeded initialisation).
         version: u64,
         /// The learner epoch of its weights (0 = the seeded initialisation).
@@ -156,6 +162,8 @@ impl Acting {
                 let device = segdoom_policy::parse_device(device).map_err(policy_err)?;
                 let policy = Policy::new(spec.clone(), device, seed).map_err(policy_err)?;
                 Self::Network {
+                    frozen: Box::new(policy.inference().map_err(policy_err)?),
+                    scales: input_scales(spec).map_err(tch_err)?,
                     policy: Box::new(policy),
                     version: 0,
                     epoch: 0,
@@ -191,7 +199,7 @@ impl Acting {
         }
     }
 
-    fn batch(policy: &Policy, obs: &[&EnvObs]) -> Result<Tensor> {
+    fn batch(policy: &Policy, scales: &[f32], obs: &[&EnvObs]) -> Result<Tensor> {
         let spec = policy.spec();
         let n = obs.len() as i64;
         let t = if spec.representation == Representation::Vector {
@@ -201,12 +209,21 @@ impl Acting {
             }
             Tensor::from_slice(&flat).view([n, i64::from(spec.obs_dim)]).to_device(policy.device())
         } else {
-            let flat: Vec<u8> = obs.iter().flat_map(|o| o.input.iter().copied()).collect();
             let (c, h, w) = (i64::from(spec.channels()), i64::from(spec.height), i64::from(spec.width));
-            if flat.len() as i64 != n * c * h * w {
+            let plane = (h * w) as usize;
+            if scales.len() != c as usize || obs.iter().any(|o| o.input.len() != c as usize * plane) {
                 return Err(Error::Config(format!("observations are not {c}x{h}x{w}")));
             }
-            preprocess(spec, &Tensor::from_slice(&flat).view([n, c, h, w]).to_device(policy.device()))
+            // The bytes scaled to floats in one pass: [`preprocess`]'s
+            // product (byte as f32 times the channel's f32 factor, so the
+            // same floats) without its uint8 and float intermediate tensors.
+            let mut flat = Vec::with_capacity(obs.len() * c as usize * plane);
+            for o in obs {
+                for (channel, &scale) in o.input.chunks_exact(plane).zip(scales) {
+                    flat.extend(channel.iter().map(|&b| f32::from(b) * scale));
+                }
+            }
+            Tensor::from_slice(&flat).view([n, c, h, w]).to_device(policy.device())
         };
         Ok(t)
     }
@@ -234,14 +251,14 @@ impl Acting {
                     .map(|_| Choice { action: (rng.next_u64() % *num_actions as u64) as usize, log_prob, value: 0.0 })
                     .collect())
             }
-            Self::Network { policy, deterministic, seed, rngs, lstm, .. } => {
-                let x = Self::batch(policy, obs)?;
+            Self::Network { policy, frozen, scales, deterministic, seed, rngs, lstm, .. } => {
+                let x = Self::batch(policy, scales, obs)?;
                 let out = if policy.is_recurrent() {
-                    let (out, next) = Self::recurrent_step(policy, lstm, envs, &x, starts)?;
+                    let (out, next) = Self::recurrent_step(policy, frozen, lstm, envs, &x, starts)?;
                     Self::store_states(policy, lstm, envs, &next)?;
                     out
                 } else {
-                    tch::no_grad(|| policy.forward_t(&x, false))
+                    frozen.forward(&x)
                 };
                 let cpu =
                     |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1));
@@ -266,6 +283,7 @@ impl Acting {
     /// the outputs and the states after it (nothing stored).
     fn recurrent_step(
         policy: &Policy,
+        frozen: &Inference,
         lstm: &mut Vec<LstmRows>,
         envs: &[usize],
         x: &Tensor,
@@ -281,7 +299,7 @@ impl Acting {
         let state = LstmState::from_rows(&h, &c, hidden, policy.device()).map_err(policy_err)?;
         let flags: Vec<f32> = starts.iter().map(|&s| if s { 1.0 } else { 0.0 }).collect();
         let starts = Tensor::from_slice(&flags).to_device(policy.device());
-        Ok(tch::no_grad(|| policy.forward_seq_t(x, envs.len() as i64, &state, &starts, false)))
+        Ok(frozen.step(x, &state, &starts))
     }
 
     /// Env `env`'s stored state, zeros for an env not seen yet (grown so).
@@ -325,12 +343,12 @@ impl Acting {
     pub fn values(&self, obs: &[&EnvObs]) -> Result<Vec<f32>> {
         match self {
             Self::Random { .. } => Ok(vec![0.0; obs.len()]),
-            Self::Network { policy, .. } => {
+            Self::Network { policy, frozen, scales, .. } => {
                 if obs.is_empty() {
                     return Ok(Vec::new());
                 }
-                let x = Self::batch(policy, obs)?;
-                let v = tch::no_grad(|| policy.forward_t(&x, false).values);
+                let x = Self::batch(policy, scales, obs)?;
+                let v = frozen.forward(&x).values;
                 Vec::<f32>::try_from(v.to_device(Device::Cpu)).map_err(tch_err)
             }
         }
@@ -352,9 +370,9 @@ impl Acting {
             )));
         }
         match self {
-            Self::Network { policy, lstm, .. } if policy.is_recurrent() && !obs.is_empty() => {
-                let x = Self::batch(policy, obs)?;
-                let (out, _) = Self::recurrent_step(policy, lstm, envs, &x, starts)?;
+            Self::Network { policy, frozen, scales, lstm, .. } if policy.is_recurrent() && !obs.is_empty() => {
+                let x = Self::batch(policy, scales, obs)?;
+                let (out, _) = Self::recurrent_step(policy, frozen, lstm, envs, &x, starts)?;
                 Vec::<f32>::try_from(out.values.to_kind(Kind::Float).to_device(Device::Cpu)).map_err(tch_err)
             }
             _ => self.values(obs),
@@ -370,7 +388,7 @@ impl Acting {
 
     /// [`Self::apply`] at `now` (tests move the clock).
     fn apply_at(&mut self, run: &str, message: &[u8], now: Instant) -> Result<u64, Rejected> {
-        let Self::Network { policy, version, epoch, heard, .. } = self else {
+        let Self::Network { policy, frozen, version, epoch, heard, .. } = self else {
             return Ok(0);
         };
         let w: PolicyWeights = segdoom_proto::decode(message).map_err(|e| Rejected::Decode(e.to_string()))?;
@@ -408,12 +426,23 @@ impl Acting {
         if !fresh.is_finite() {
             return Err(Rejected::NonFinite(w.version));
         }
+        **frozen = fresh.inference().map_err(|e| Rejected::Weights(e.to_string()))?;
         **policy = fresh;
         *version = w.version;
         *epoch = w.epoch;
         *heard = now;
         Ok(w.version)
     }
+}
+
+/// The factor of each input channel of `spec`'s images: what [`preprocess`]
+/// makes of a one in each (none for vectors).
+fn input_scales(spec: &NetworkSpec) -> std::result::Result<Vec<f32>, tch::TchError> {
+    if spec.representation == Representation::Vector {
+        return Ok(Vec::new());
+    }
+    let ones = Tensor::ones([1, i64::from(spec.channels()), 1, 1], (Kind::Uint8, Device::Cpu));
+    Vec::<f32>::try_from(preprocess(spec, &ones).flatten(0, -1))
 }
 
 fn argmax(row: &[f32]) -> usize {
@@ -480,7 +509,9 @@ mod tests {
         assert_eq!(acting.apply("r", &weights("r", 3, &trained)), Ok(3));
         assert_eq!(acting.version(), 3);
         let want = tch::no_grad(|| trained.forward_t(&Tensor::from_slice(&obs.vector).view([1, 4]), false).values);
-        assert_eq!(acting.values(&[&obs]).unwrap(), Vec::<f32>::try_from(want).unwrap());
+        // The frozen copy acts: the same function, up to float32 rounding.
+        let (got, want) = (acting.values(&[&obs]).unwrap(), Vec::<f32>::try_from(want).unwrap());
+        assert!(got.len() == 1 && (got[0] - want[0]).abs() <= 1e-5 * want[0].abs().max(1e-3), "{got:?} {want:?}");
         assert!(matches!(acting.apply("r", &weights("r", 3, &trained)), Err(Rejected::Old { .. })), "replays");
         let rogue = weights("r", u64::MAX, &trained);
         let restarted = |version: u64, epoch: u64| trained.to_weights_message("r", version, epoch).unwrap();
@@ -617,5 +648,76 @@ mod tests {
         }
         assert!(seen.iter().all(|&s| s), "every action comes up");
         assert!(Acting::new(PolicyKind::Network, &spec, "tpu", 0, false).is_err());
+    }
+
+    /// The batch is what `preprocess` makes of the observations' bytes,
+    /// float for float.
+    #[test]
+    fn batches_scale_the_bytes_as_preprocess() {
+        for repr in [Representation::Ss, Representation::RgbSs, Representation::SsStack] {
+            let spec = NetworkSpec::thesis(repr, 4).with_frame(36, 40);
+            let acting = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
+            let Acting::Network { policy, scales, .. } = &acting else { unreachable!() };
+            let c = spec.channels() as usize;
+            let obs: Vec<EnvObs> = (0..3)
+                .map(|i| EnvObs {
+                    input: (0..c * 36 * 40).map(|j| ((j * 7 + i) % 256) as u8).collect(),
+                    ..EnvObs::default()
+                })
+                .collect();
+            let refs: Vec<&EnvObs> = obs.iter().collect();
+            let got = Acting::batch(policy, scales, &refs).unwrap();
+            let bytes: Vec<u8> = obs.iter().flat_map(|o| o.input.iter().copied()).collect();
+            let want = preprocess(&spec, &Tensor::from_slice(&bytes).view([3, c as i64, 36, 40]));
+            assert!(got.equal(&want), "{repr:?}");
+        }
+    }
+
+    /// Where an acting step's time goes at the thesis frame, 2 envs:
+    /// `cargo test --release -p segdoom-actor --lib profile_act -- --ignored
+    /// --nocapture`. "cold": after writing 64 MiB, as the engine's frames
+    /// push the weights out of the caches between two steps.
+    #[test]
+    #[ignore = "a timing profile, not a check"]
+    fn profile_act() {
+        let mut evict = Tensor::zeros([16 << 20], (Kind::Float, Device::Cpu));
+        for repr in [Representation::Ss, Representation::RgbSs] {
+            let spec = NetworkSpec::thesis(repr, 1);
+            let mut acting = Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap();
+            let pixels = (spec.channels() * spec.height * spec.width) as usize;
+            let obs: Vec<EnvObs> =
+                (0..2).map(|i| EnvObs { input: vec![i as u8 + 1; pixels], ..EnvObs::default() }).collect();
+            let refs: Vec<&EnvObs> = obs.iter().collect();
+            let Acting::Network { policy, scales, .. } = &acting else { unreachable!() };
+            let (x, frozen) = (Acting::batch(policy, scales, &refs).unwrap(), policy.inference().unwrap());
+            let mut time = |cold: bool, f: &mut dyn FnMut()| {
+                let mut t = Vec::new();
+                for _ in 0..60 {
+                    if cold {
+                        let _ = evict.fill_(1.0);
+                    }
+                    let start = Instant::now();
+                    f();
+                    t.push(start.elapsed().as_secs_f64() * 1e3);
+                }
+                t.sort_by(f64::total_cmp);
+                t[30]
+            };
+            let (batch_warm, fwd_warm, fwd_cold) = {
+                let Acting::Network { policy, scales, .. } = &acting else { unreachable!() };
+                (
+                    time(false, &mut || drop(Acting::batch(policy, scales, &refs).unwrap())),
+                    time(false, &mut || drop(frozen.forward(&x))),
+                    time(true, &mut || drop(frozen.forward(&x))),
+                )
+            };
+            let act_warm = time(false, &mut || drop(acting.act(&[0, 1], &refs, &[false; 2]).unwrap()));
+            let act_cold = time(true, &mut || drop(acting.act(&[0, 1], &refs, &[false; 2]).unwrap()));
+            println!(
+                "{repr:?} threads {}: batch {batch_warm:.3} ms; forward warm {fwd_warm:.3} cold {fwd_cold:.3} ms; \
+                 act warm {act_warm:.3} cold {act_cold:.3} ms",
+                tch::get_num_threads()
+            );
+        }
     }
 }

@@ -1,6 +1,16 @@
 //! `segdoom bench actor`: agent steps/s of the actor beside the raw `vizdoom`
 //! Python loop with the same game settings, measured in the same run, and
 //! the bytes each agent step costs on the bus per representation.
+//!
+//! Each network row also gets its ceiling, measured in the same run: the
+//! actor steps its envs, then runs one batched forward pass while they
+//! wait, so with the engine at the raw loop's `R` steps/s (all envs
+//! together) and the network at `F` FLOPs a sample on a CPU of `P` FLOP/s
+//! (a large float32 matmul's rate, timed with tch on libtorch's threads,
+//! as the actor runs them, for 0.5 s a round: the best round) an agent
+//! step costs at least `1/R + F/P` seconds: the ceiling is
+//! `1 / (1/R + F/P)` steps/s, whatever the number of envs (`n` envs: `n/R`
+//! engine plus `n F/P` network per batch).
 
 use std::io::Write;
 use std::process::{Command, Stdio};
@@ -42,6 +52,14 @@ pub struct ActorBenchArgs {
     /// Rows to measure (raw is always measured).
     #[arg(long, value_delimiter = ',', default_value = "random,rgb,ss,rgb_ss,ss_stack")]
     rows: Vec<String>,
+    /// libtorch's intra-op threads for the actor (and the matmul peak and
+    /// forward timings) [default: libtorch's, one per core].
+    #[arg(long)]
+    torch_threads: Option<u32>,
+    /// How long a ready env waits for the others to share its forward pass,
+    /// in ms [default: the actor's].
+    #[arg(long)]
+    batch_wait_ms: Option<f64>,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -54,6 +72,50 @@ struct Row {
     runs: Vec<f64>,
     /// Mean bytes on the wire per agent step (received by a subscriber).
     wire_bytes_per_step: Option<f64>,
+    /// The network's FLOPs per sample (0 for the random policy; None for the raw loop).
+    forward_flops: Option<f64>,
+    /// The acting forward pass at the bench's batch (one sample per env),
+    /// timed alone in this process, in ms (None without a network).
+    forward_ms: Option<f64>,
+    /// The most a float32 actor can reach: `1 / (1/raw + forward_flops / peak)`.
+    ceiling_steps_per_second: Option<f64>,
+    /// `steps_per_second / ceiling_steps_per_second`.
+    of_ceiling: Option<f64>,
+}
+
+/// The CPU's float32 matmul rate in FLOP/s: 1024x1024 products on
+/// libtorch's intra-op threads for about `seconds` (after one warm-up).
+pub(crate) fn gemm_peak(seconds: f64) -> f64 {
+    let opts = (tch::Kind::Float, tch::Device::Cpu);
+    let (a, b) = (tch::Tensor::rand([1024, 1024], opts), tch::Tensor::rand([1024, 1024], opts));
+    let _ = a.matmul(&b);
+    let started = std::time::Instant::now();
+    let mut products = 0u32;
+    while started.elapsed().as_secs_f64() < seconds {
+        let _ = a.matmul(&b);
+        products += 1;
+    }
+    f64::from(products) * 2.0 * 1024f64.powi(3) / started.elapsed().as_secs_f64()
+}
+
+/// Milliseconds of the acting forward pass of `spec` for `envs` samples
+/// (the median of rounds of 20 over about `seconds`).
+fn forward_ms(spec: &segdoom_policy::NetworkSpec, envs: u32, seconds: f64) -> anyhow::Result<f64> {
+    let policy = segdoom_policy::Policy::new(spec.clone(), tch::Device::Cpu, 0)?;
+    let frozen = policy.inference()?;
+    let shape = [i64::from(envs), i64::from(spec.channels()), i64::from(spec.height), i64::from(spec.width)];
+    let x = tch::Tensor::rand(shape, (tch::Kind::Float, tch::Device::Cpu));
+    let _ = frozen.forward(&x);
+    let started = std::time::Instant::now();
+    let mut rounds = Vec::new();
+    while started.elapsed().as_secs_f64() < seconds || rounds.is_empty() {
+        let t = std::time::Instant::now();
+        for _ in 0..20 {
+            let _ = frozen.forward(&x);
+        }
+        rounds.push(t.elapsed().as_secs_f64() * 1e3 / 20.0);
+    }
+    Ok(median(&rounds))
 }
 
 /// The median of `v` (the upper middle one for an even count; 0 when empty).
@@ -147,6 +209,26 @@ fn bus(run: &RunId) -> anyhow::Result<Bus> {
     Ok(Bus { actor, received, _counter: counter, _subscriber: subscriber })
 }
 
+fn actor_config(
+    game: &GameConfig,
+    args: &ActorBenchArgs,
+    policy: PolicyKind,
+    representation: Representation,
+) -> ActorConfig {
+    ActorConfig {
+        run: "bench".into(),
+        id: Some("bench-actor".into()),
+        envs: args.envs,
+        policy,
+        torch_threads: args.torch_threads,
+        batch_wait_ms: args.batch_wait_ms.unwrap_or(ActorConfig::default().batch_wait_ms),
+        weights_query_ms: 50,
+        stats_interval_s: 3600.0,
+        env: EnvConfig::Doom(DoomEnvConfig { representation, stack: 4, game: game.clone(), ..Default::default() }),
+        ..ActorConfig::default()
+    }
+}
+
 fn actor_run(
     bus: &Bus,
     game: &GameConfig,
@@ -155,17 +237,7 @@ fn actor_run(
     representation: Representation,
     round: u32,
 ) -> anyhow::Result<(ActorReport, u64)> {
-    let config = ActorConfig {
-        run: "bench".into(),
-        id: Some("bench-actor".into()),
-        envs: args.envs,
-        seed: u64::from(round) * 100,
-        policy,
-        weights_query_ms: 50,
-        stats_interval_s: 3600.0,
-        env: EnvConfig::Doom(DoomEnvConfig { representation, stack: 4, game: game.clone(), ..Default::default() }),
-        ..ActorConfig::default()
-    };
+    let config = ActorConfig { seed: u64::from(round) * 100, ..actor_config(game, args, policy, representation) };
     let before = bus.received.load(Ordering::Relaxed);
     let (_trigger, shutdown) = Shutdown::new();
     let report = segdoom_actor::service::run(&config, &bus.actor, Some(args.steps), &shutdown)?;
@@ -191,14 +263,20 @@ fn parse_row(name: &str) -> anyhow::Result<(PolicyKind, Representation, &'static
 /// Runs the benchmark and prints the table.
 pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
     let game = game(&args)?;
+    if let Some(n) = args.torch_threads {
+        // As the actor sets it, before the first measurement.
+        tch::set_num_threads(n.max(1) as i32);
+    }
     let rows: Vec<_> = args.rows.iter().map(|r| parse_row(r)).collect::<anyhow::Result<_>>()?;
     let run = RunId::new("bench")?;
     let bus = bus(&run)?;
     let mut raw = Vec::new();
+    let mut peaks = Vec::new();
     let mut measured: Vec<(Vec<f64>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); rows.len()];
     for round in 0..args.repeat.max(1) {
         tracing::info!(round = round + 1, of = args.repeat, "raw vizdoom loop");
         raw.push(raw_loops(&game, &args, round)?);
+        peaks.push(gemm_peak(0.5));
         for ((policy, repr, name), (rates, bytes)) in rows.iter().zip(measured.iter_mut()) {
             tracing::info!(round = round + 1, of = args.repeat, "{name}");
             let (report, received) = actor_run(&bus, &game, &args, *policy, *repr, round)?;
@@ -209,25 +287,47 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
             bytes.push(received as f64 / report.steps.max(1) as f64);
         }
     }
+    // The peak: the best round's (other load on the cores only lowers it).
+    let (raw_rate, peak) = (median(&raw), peaks.iter().copied().fold(0.0, f64::max));
     let mut table = vec![Row {
         name: "raw vizdoom Python loop (baseline)".into(),
-        steps_per_second: median(&raw),
+        steps_per_second: raw_rate,
         runs: raw,
         wire_bytes_per_step: None,
+        forward_flops: None,
+        forward_ms: None,
+        ceiling_steps_per_second: None,
+        of_ceiling: None,
     }];
-    for ((_, _, name), (rates, bytes)) in rows.iter().zip(measured) {
+    for ((policy, repr, name), (rates, bytes)) in rows.iter().zip(measured) {
+        let (flops, forward) = match policy {
+            PolicyKind::Random => (0.0, None),
+            PolicyKind::Network => {
+                let spec = actor_config(&game, &args, *policy, *repr).env.spec()?;
+                (segdoom_policy::net::forward_flops(&spec), Some(forward_ms(&spec, args.envs, 0.3)?))
+            }
+        };
+        let ceiling = 1.0 / (1.0 / raw_rate + flops / peak);
+        let rate = median(&rates);
         table.push(Row {
             name: (*name).into(),
-            steps_per_second: median(&rates),
+            steps_per_second: rate,
             runs: rates,
             wire_bytes_per_step: Some(median(&bytes)),
+            forward_flops: Some(flops),
+            forward_ms: forward,
+            ceiling_steps_per_second: Some(ceiling),
+            of_ceiling: Some(rate / ceiling),
         });
     }
+    // One batched engine step: every env steps once, side by side.
+    let engine_ms = 1e3 * f64::from(args.envs) / raw_rate;
     let wad = game.wad.as_ref().map_or("vizdoom multi_deathmatch.wad".into(), |w| w.display().to_string());
     if args.json {
         let doc = serde_json::json!({
             "wad": wad, "map": game.map, "bots": game.bots, "envs": args.envs,
-            "steps_per_env": args.steps, "repeat": args.repeat, "rows": table,
+            "steps_per_env": args.steps, "repeat": args.repeat, "torch_threads": tch::get_num_threads(),
+            "gemm_flops_per_second": peak, "gemm_runs": peaks, "engine_ms_per_batch": engine_ms, "rows": table,
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
@@ -236,23 +336,44 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
         "agent steps/s, {wad} {}, {} bots, {} env(s), {} steps per env, median of {}",
         game.map, game.bots, args.envs, args.steps, args.repeat
     );
+    println!(
+        "engine {engine_ms:.2} ms per batched step of {} env(s); float32 matmul peak {:.1} GFLOP/s on {} torch \
+         thread(s) (measured now)",
+        args.envs,
+        peak / 1e9,
+        tch::get_num_threads()
+    );
     println!();
-    println!("{:<40} {:>9} {:>8} {:>13}   runs", "", "steps/s", "vs raw", "wire B/step");
+    println!(
+        "{:<40} {:>9} {:>8} {:>13} {:>7} {:>8} {:>10} {:>8} {:>8}   runs",
+        "", "steps/s", "vs raw", "wire B/step", "MFLOP", "fwd ms", "@peak ms", "ceiling", "of ceil"
+    );
     let base = table[0].steps_per_second;
+    let or_dash = |v: Option<String>| v.unwrap_or_else(|| "-".into());
     for r in &table {
-        let bytes = r.wire_bytes_per_step.map_or("-".into(), |b| format!("{b:.0}"));
+        let bytes = or_dash(r.wire_bytes_per_step.map(|b| format!("{b:.0}")));
         let runs: Vec<String> = r.runs.iter().map(|v| format!("{v:.0}")).collect();
+        // The network's batch at the matmul peak, against its measured time.
+        let at_peak = r.forward_flops.map(|f| 1e3 * f * f64::from(args.envs) / peak);
         println!(
-            "{:<40} {:>9.0} {:>7.1}% {:>13}   {}",
+            "{:<40} {:>9.0} {:>7.1}% {:>13} {:>7} {:>8} {:>10} {:>8} {:>8}   {}",
             r.name,
             r.steps_per_second,
             100.0 * r.steps_per_second / base,
             bytes,
+            or_dash(r.forward_flops.map(|f| format!("{:.1}", f / 1e6))),
+            or_dash(r.forward_ms.map(|m| format!("{m:.2}"))),
+            or_dash(at_peak.map(|m| format!("{m:.2}"))),
+            or_dash(r.ceiling_steps_per_second.map(|c| format!("{c:.0}"))),
+            or_dash(r.of_ceiling.map(|o| format!("{:.0}%", 100.0 * o))),
             runs.join(" ")
         );
     }
     println!();
-    println!("targets: random policy >= 95% of the raw loop; SS <= 1024 B on the wire per agent step");
+    println!(
+        "targets: random policy >= 95% of the raw loop; SS <= 1024 B on the wire per agent step; \
+         SS and RGB+SS >= 75% of the ceiling (2 envs)"
+    );
     Ok(())
 }
 

@@ -27,7 +27,7 @@ mod omp;
 pub mod spec;
 pub mod weights;
 
-pub use net::{LstmState, Policy, PolicyOutput, Precision};
+pub use net::{Inference, LstmState, Policy, PolicyOutput, Precision};
 pub use spec::{NetworkSpec, Representation};
 
 pub use segdoom_torchkit::{SplitMix64, bf16_bits};

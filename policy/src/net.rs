@@ -87,8 +87,17 @@ fn conv(p: nn::Path, i: i64, o: i64, k: i64, stride: i64, seeder: &mut Seeder) -
 /// PyTorch's batch-norm initialisation (tch's default draws the weight
 /// uniformly from 0..1).
 fn batch_norm() -> nn::BatchNormConfig {
-    nn::BatchNormConfig { ws_init: nn::Init::Const(1.), bs_init: nn::Init::Const(0.), ..Default::default() }
+    nn::BatchNormConfig {
+        eps: BN_EPS,
+        ws_init: nn::Init::Const(1.),
+        bs_init: nn::Init::Const(0.),
+        ..Default::default()
+    }
 }
+
+/// Batch norm's epsilon (PyTorch's and SB3's default), which
+/// [`Policy::inference`] folds into the weights.
+const BN_EPS: f64 = 1e-5;
 
 /// The arithmetic of the convolutional extractor's forward and backward
 /// passes. Weights, batch-norm statistics, heads, losses and the optimiser
@@ -594,6 +603,239 @@ impl Policy {
     }
 }
 
+/// A frozen float32 copy of a [`Policy`] for acting ([`Policy::inference`]):
+/// eval-mode batch norm folded into the convolution and feature-layer
+/// weights before it, the policy and value heads fused into three matmuls,
+/// convolutions in channels-last, no autograd. The same function as
+/// [`Policy::forward_t`] with `train = false` (up to float32 rounding)
+/// without the four batch-norm ops and with one matmul chain for both
+/// heads. At 144x256, batch 2, on 2 AVX2 cores: 1.81 ms against
+/// forward_t's 2.04 ms (SS), 2.08 against 2.12 ms (RGB+SS), of which the
+/// convolutions run at ~70 GFLOP/s (a large matmul: ~160) and the feature
+/// layer, 12.8 MFLOP on 12.5 MiB of weights, is bound by memory (0.5 ms
+/// warm, 0.7 ms cold): see `tests::profile_inference`. It copies the
+/// weights: rebuild it when they change.
+pub struct Inference {
+    /// Folded convolutions: weight, bias, stride.
+    convs: Vec<(Tensor, Tensor, i64)>,
+    /// The folded feature layer (None: SB3's MLP policy, a flatten).
+    feature: Option<(Tensor, Tensor)>,
+    /// The LSTM: `[W_ih | W_hh]` (one matmul for both halves of the gates)
+    /// and `b_ih + b_hh`.
+    lstm: Option<(Tensor, Tensor)>,
+    /// The fused heads: the two first layers side by side, the two second
+    /// layers block-diagonal, and `[action_net, 0; 0, value_net]`.
+    heads: [(Tensor, Tensor); 3],
+    num_actions: i64,
+    hidden: i64,
+    channels_last: bool,
+}
+
+impl std::fmt::Debug for Inference {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Inference").field("convs", &self.convs.len()).field("lstm", &self.lstm.is_some()).finish()
+    }
+}
+
+/// `t` with NHWC strides under its NCHW shape: what libtorch's convolutions
+/// take as channels-last (tch has no `memory_format` argument).
+fn to_channels_last(t: &Tensor) -> Tensor {
+    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+/// Eval-mode batch norm after a layer of weight `w` (`[out, ...]`) and bias
+/// `b`, folded into them: `bn(w x + b) = (s w) x + s (b - mean) + beta` with
+/// `s = gamma / sqrt(var + eps)`. Computed in float64, returned float32.
+fn fold(w: &Tensor, b: Option<&Tensor>, bn: &nn::BatchNorm) -> Result<(Tensor, Tensor)> {
+    let d = |t: &Tensor| t.detach().to_kind(Kind::Double);
+    let out = w.size()[0];
+    let ones = || Tensor::ones([out], (Kind::Double, w.device()));
+    let gamma = bn.ws.as_ref().map_or_else(ones, d);
+    let beta = bn.bs.as_ref().map_or_else(|| ones() * 0.0, d);
+    let s = gamma / (d(&bn.running_var) + BN_EPS).f_sqrt()?;
+    let mut shape = vec![out];
+    shape.resize(w.dim(), 1);
+    let w = d(w) * s.f_view(shape.as_slice())?;
+    let b = b.map_or_else(|| ones() * 0.0, d);
+    let b = (b - d(&bn.running_mean)) * s + beta;
+    Ok((w.f_to_kind(Kind::Float)?.f_contiguous()?, b.f_to_kind(Kind::Float)?))
+}
+
+/// A linear layer's weight and bias, detached float32.
+fn frozen(l: &nn::Linear) -> (Tensor, Tensor) {
+    let w = l.ws.detach().to_kind(Kind::Float);
+    let b = l.bs.as_ref().map_or_else(|| Tensor::zeros([w.size()[0]], (Kind::Float, w.device())), |b| b.detach());
+    (w, b.to_kind(Kind::Float))
+}
+
+/// `[a, 0; 0, b]`.
+fn block_diag(a: &Tensor, b: &Tensor) -> Tensor {
+    let (sa, sb) = (a.size(), b.size());
+    let opts = (Kind::Float, a.device());
+    let top = Tensor::cat(&[a.shallow_clone(), Tensor::zeros([sa[0], sb[1]], opts)], 1);
+    let bottom = Tensor::cat(&[Tensor::zeros([sb[0], sa[1]], opts), b.shallow_clone()], 1);
+    Tensor::cat(&[top, bottom], 0)
+}
+
+impl Policy {
+    /// A frozen float32 copy of this network for acting ([`Inference`]),
+    /// from the weights and batch-norm statistics as they are now.
+    pub fn inference(&self) -> Result<Inference> {
+        self.inference_with(true)
+    }
+
+    /// [`Policy::inference`] with the convolutions in NCHW or in
+    /// channels-last (the profile compares them).
+    fn inference_with(&self, channels_last: bool) -> Result<Inference> {
+        tch::no_grad(|| {
+            let (convs, feature) = match &self.cnn {
+                Some(cnn) => {
+                    let mut convs = Vec::with_capacity(cnn.convs.len());
+                    for ((conv, bn), &stride) in cnn.convs.iter().zip(&cnn.strides) {
+                        let (w, b) = fold(&conv.ws, conv.bs.as_ref(), bn)?;
+                        convs.push((if channels_last { to_channels_last(&w) } else { w }, b, stride));
+                    }
+                    let (w, b) = fold(&cnn.linear.ws, cnn.linear.bs.as_ref(), &cnn.bn)?;
+                    // The flatten reads NCHW order; a channels-last activation
+                    // is made contiguous first (6 KiB a sample).
+                    (convs, Some((w, b)))
+                }
+                None => (Vec::new(), None),
+            };
+            let lstm = self.lstm.as_ref().map(|l| {
+                let w = Tensor::cat(&[l.w_ih.detach(), l.w_hh.detach()], 1);
+                (w, l.b_ih.detach() + l.b_hh.detach())
+            });
+            let ((p0, pb0), (v0, vb0)) = (frozen(&self.pi.l0), frozen(&self.vf.l0));
+            let ((p2, pb2), (v2, vb2)) = (frozen(&self.pi.l2), frozen(&self.vf.l2));
+            let ((a, ab), (v, vb)) = (frozen(&self.action_net), frozen(&self.value_net));
+            let heads = [
+                (Tensor::cat(&[p0, v0], 0), Tensor::cat(&[pb0, vb0], 0)),
+                (block_diag(&p2, &v2), Tensor::cat(&[pb2, vb2], 0)),
+                (block_diag(&a, &v), Tensor::cat(&[ab, vb], 0)),
+            ];
+            Ok(Inference {
+                convs,
+                feature,
+                lstm,
+                heads,
+                num_actions: i64::from(self.spec.num_actions),
+                hidden: i64::from(self.spec.lstm_hidden),
+                channels_last,
+            })
+        })
+    }
+}
+
+impl Inference {
+    /// The extractor's features of preprocessed input (as
+    /// [`Policy::forward_t`] takes it).
+    fn features(&self, obs: &Tensor) -> Tensor {
+        let Some((w, b)) = &self.feature else {
+            return obs.flatten(1, -1);
+        };
+        let mut x = if self.channels_last { to_channels_last(obs) } else { obs.shallow_clone() };
+        for (w, b, stride) in &self.convs {
+            x = x.conv2d(w, Some(b), [*stride, *stride], [0, 0], [1, 1], 1);
+            let _ = x.relu_();
+        }
+        let mut x = x.contiguous().flatten(1, -1).linear(w, Some(b));
+        let _ = x.relu_();
+        x
+    }
+
+    fn heads(&self, latent: &Tensor) -> PolicyOutput {
+        let [(w0, b0), (w2, b2), (w, b)] = &self.heads;
+        let out = latent.linear(w0, Some(b0)).tanh_().linear(w2, Some(b2)).tanh_().linear(w, Some(b));
+        // Contiguous, as forward_t's: readers copy them to host vectors.
+        let (logits, values) = (out.narrow(1, 0, self.num_actions), out.select(1, self.num_actions));
+        PolicyOutput { logits: logits.contiguous(), values: values.contiguous() }
+    }
+
+    /// One LSTM step from `(h, c)` (zero when `state` is None) for the
+    /// samples whose `keep` is 1 (0 zeroes the state entering the step).
+    fn lstm_step(&self, w: &Tensor, b: &Tensor, x: &Tensor, state: Option<(&LstmState, &Tensor)>) -> LstmState {
+        let n = x.size()[0];
+        let (h, c) = match state {
+            Some((s, keep)) => (&s.h * keep, &s.c * keep),
+            None => {
+                let z = || Tensor::zeros([n, self.hidden], (Kind::Float, x.device()));
+                (z(), z())
+            }
+        };
+        let gates = Tensor::cat(&[x.shallow_clone(), h], 1).linear(w, Some(b));
+        let g = gates.chunk(4, -1);
+        let c = g[1].sigmoid() * c + g[0].sigmoid() * g[2].tanh();
+        let h = g[3].sigmoid() * c.tanh();
+        LstmState { h, c }
+    }
+
+    /// [`Policy::forward_t`] in eval mode: a recurrent network starts every
+    /// sample from the zero state.
+    pub fn forward(&self, obs: &Tensor) -> PolicyOutput {
+        tch::no_grad(|| {
+            let features = self.features(obs);
+            match &self.lstm {
+                None => self.heads(&features),
+                Some((w, b)) => self.heads(&self.lstm_step(w, b, &features, None).h),
+            }
+        })
+    }
+
+    /// One step of each of `N` environments in eval mode: what
+    /// [`Policy::forward_seq_t`] gives for `N` sequences of length one.
+    /// `state`: `[N, H]` each; `starts`: `[N]`, 1.0 zeroes the state
+    /// entering the step. A feed-forward network gives the state back.
+    pub fn step(&self, obs: &Tensor, state: &LstmState, starts: &Tensor) -> (PolicyOutput, LstmState) {
+        tch::no_grad(|| {
+            let features = self.features(obs);
+            match &self.lstm {
+                None => (self.heads(&features), LstmState { h: state.h.shallow_clone(), c: state.c.shallow_clone() }),
+                Some((w, b)) => {
+                    let keep = (-starts.to_kind(Kind::Float) + 1.0).unsqueeze(-1);
+                    let next = self.lstm_step(w, b, &features, Some((state, &keep)));
+                    (self.heads(&next.h), next)
+                }
+            }
+        })
+    }
+
+    /// Whether the network is recurrent.
+    pub fn is_recurrent(&self) -> bool {
+        self.lstm.is_some()
+    }
+}
+
+/// Floating-point operations of one sample's forward pass of the network of
+/// `spec`: 2 per multiply-add of the convolutions, the feature layer, the
+/// LSTM step and the heads (biases, batch norm and activations, a few
+/// hundred thousand elementwise ops, left out). The thesis SS network at
+/// 144x256: 70.3 MFLOP (conv 1: 35x63 outputs x 32 x 25; conv 2: 16x30 x 64
+/// x 512; conv 3: 14x28 x 64 x 576; feature layer: 25,088 x 128), RGB+SS
+/// 80.9.
+pub fn forward_flops(spec: &NetworkSpec) -> f64 {
+    let mut macs = 0.0;
+    let mut inputs = f64::from(spec.obs_dim);
+    if spec.representation != Representation::Vector {
+        let (mut c, mut h, mut w) = (f64::from(spec.channels()), spec.height, spec.width);
+        for (out, k, s) in [(32u32, 5u32, 4u32), (64, 4, 2), (64, 3, 1)] {
+            (h, w) = ((h.saturating_sub(k)) / s + 1, (w.saturating_sub(k)) / s + 1);
+            macs += f64::from(h * w * out) * c * f64::from(k * k);
+            c = f64::from(out);
+        }
+        inputs = f64::from(spec.features);
+        macs += c * f64::from(h * w) * inputs;
+    }
+    if spec.lstm_hidden > 0 {
+        let hidden = f64::from(spec.lstm_hidden);
+        macs += 4.0 * hidden * (inputs + hidden);
+        inputs = hidden;
+    }
+    let width = f64::from(spec.head_width);
+    macs += 2.0 * (inputs * width + width * width) + width * (f64::from(spec.num_actions) + 1.0);
+    2.0 * macs
+}
+
 /// Categorical log-probabilities of `actions` under `logits`.
 pub fn log_prob(logits: &Tensor, actions: &Tensor) -> Tensor {
     logits.log_softmax(-1, Kind::Float).gather(-1, &actions.unsqueeze(-1), false).squeeze_dim(-1)
@@ -783,5 +1025,186 @@ mod tests {
         assert!(!reached(&grads[0]), "the value loss trains the LSTM");
         assert!(!reached(&grads[1]), "the value loss trains the extractor");
         assert!(reached(&grads[2]));
+    }
+
+    /// Batch-norm layers (their weight, bias and running statistics) set
+    /// away from the identity they start as, so folding them is tested.
+    fn randomise_batch_norm(p: &Policy) {
+        let vars = p.var_store().variables();
+        tch::no_grad(|| {
+            for name in vars.keys().filter_map(|n| n.strip_suffix(".running_mean")) {
+                let n = vars[&format!("{name}.running_mean")].size()[0];
+                let opts = (Kind::Float, Device::Cpu);
+                for (var, value) in [
+                    ("running_mean", Tensor::randn([n], opts) * 0.3),
+                    ("running_var", Tensor::rand([n], opts) * 1.5 + 0.2),
+                    ("weight", Tensor::rand([n], opts) + 0.5),
+                    ("bias", Tensor::randn([n], opts) * 0.2),
+                ] {
+                    let mut t = vars[&format!("{name}.{var}")].shallow_clone();
+                    t.copy_(&value);
+                }
+            }
+        });
+    }
+
+    /// The largest difference of `a` and `b` relative to `b`'s largest value.
+    fn rel_diff(a: &Tensor, b: &Tensor) -> f64 {
+        let d = f64::try_from((a - b).abs().max()).unwrap();
+        d / f64::try_from(b.abs().max()).unwrap().max(1e-6)
+    }
+
+    /// The folded network is the eval-mode network: logits (hence the
+    /// action distribution) and values within float32 rounding, for the
+    /// thesis representations, channels-last or not, and the MLP policy.
+    #[test]
+    fn inference_equals_the_eval_mode_forward_pass() {
+        for repr in [Representation::Ss, Representation::RgbSs, Representation::SsStack] {
+            let spec = NetworkSpec::thesis(repr, 4).with_frame(72, 128);
+            let p = Policy::new(spec.clone(), Device::Cpu, 11).unwrap();
+            randomise_batch_norm(&p);
+            let x = Tensor::rand([3, i64::from(spec.channels()), 72, 128], (Kind::Float, Device::Cpu));
+            let want = tch::no_grad(|| p.forward_t(&x, false));
+            for channels_last in [true, false] {
+                let got = p.inference_with(channels_last).unwrap().forward(&x);
+                assert_eq!(got.logits.size(), want.logits.size());
+                assert_eq!(got.values.size(), want.values.size());
+                let (dl, dv) = (rel_diff(&got.logits, &want.logits), rel_diff(&got.values, &want.values));
+                assert!(dl < 1e-4 && dv < 1e-4, "{repr:?} channels_last {channels_last}: logits {dl}, values {dv}");
+                let (pg, pw) = (got.logits.softmax(-1, Kind::Float), want.logits.softmax(-1, Kind::Float));
+                assert!(f64::try_from((pg - pw).abs().max()).unwrap() < 1e-5, "action probabilities differ");
+            }
+        }
+        let p = Policy::new(NetworkSpec::mlp(4, 3), Device::Cpu, 2).unwrap();
+        let x = Tensor::randn([5, 4], (Kind::Float, Device::Cpu));
+        let (got, want) = (p.inference().unwrap().forward(&x), tch::no_grad(|| p.forward_t(&x, false)));
+        assert!(rel_diff(&got.logits, &want.logits) < 1e-5 && rel_diff(&got.values, &want.values) < 1e-5);
+    }
+
+    /// A recurrent network's frozen step is one step of `forward_seq_t`,
+    /// state and episode starts included.
+    #[test]
+    fn inference_steps_the_lstm_as_forward_seq_t() {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 36).with_lstm(16);
+        let p = Policy::new(spec, Device::Cpu, 5).unwrap();
+        randomise_batch_norm(&p);
+        let inf = p.inference().unwrap();
+        assert!(inf.is_recurrent());
+        let opts = (Kind::Float, Device::Cpu);
+        let obs = Tensor::rand([3, 1, 36, 36], opts);
+        let state = LstmState { h: Tensor::randn([3, 16], opts) * 0.3, c: Tensor::randn([3, 16], opts) * 0.3 };
+        let starts = Tensor::from_slice(&[0f32, 1., 0.]);
+        let (want, want_s) = tch::no_grad(|| p.forward_seq_t(&obs, 3, &state, &starts, false));
+        let (got, got_s) = inf.step(&obs, &state, &starts);
+        assert!(rel_diff(&got.logits, &want.logits) < 1e-4 && rel_diff(&got.values, &want.values) < 1e-4);
+        assert!(rel_diff(&got_s.h, &want_s.h) < 1e-4 && rel_diff(&got_s.c, &want_s.c) < 1e-4);
+        let zero = tch::no_grad(|| p.forward_t(&obs, false));
+        assert!(rel_diff(&inf.forward(&obs).logits, &zero.logits) < 1e-4, "forward starts from the zero state");
+    }
+
+    /// Milliseconds per call of `f`, the median of 7 rounds of 20 calls.
+    fn time_ms(mut f: impl FnMut()) -> f64 {
+        for _ in 0..10 {
+            f();
+        }
+        let mut rounds: Vec<f64> = (0..7)
+            .map(|_| {
+                let t = std::time::Instant::now();
+                for _ in 0..20 {
+                    f();
+                }
+                t.elapsed().as_secs_f64() * 1e3 / 20.0
+            })
+            .collect();
+        rounds.sort_by(f64::total_cmp);
+        rounds[3]
+    }
+
+    /// The profile of acting's forward pass at the thesis frame, batch 2
+    /// (two envs), for the variants: `cargo test --release -p
+    /// segdoom-policy --lib profile_inference -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a timing profile, not a check"]
+    fn profile_inference() {
+        let opts = (Kind::Float, Device::Cpu);
+        let n = 1024;
+        let (a, b) = (Tensor::rand([n, n], opts), Tensor::rand([n, n], opts));
+        for threads in [1, 2] {
+            tch::set_num_threads(threads);
+            let ms = time_ms(|| {
+                let _ = a.matmul(&b);
+            });
+            println!("threads {threads}: {n}^3 matmul {ms:.2} ms = {:.1} GFLOP/s", 2.0 * (n as f64).powi(3) / ms / 1e6);
+        }
+        // What the engine's frames do to the caches between two actions.
+        let mut evict = Tensor::zeros([16 << 20], opts);
+        for repr in [Representation::Ss, Representation::RgbSs] {
+            let spec = NetworkSpec::thesis(repr, 1);
+            let p = Policy::new(spec.clone(), Device::Cpu, 1).unwrap();
+            randomise_batch_norm(&p);
+            let x = Tensor::rand([2, i64::from(spec.channels()), 144, 256], opts);
+            let (nchw, cl) = (p.inference_with(false).unwrap(), p.inference_with(true).unwrap());
+            println!("{repr:?}: {:.1} MFLOP a sample", forward_flops(&spec) / 1e6);
+            for threads in [1, 2] {
+                tch::set_num_threads(threads);
+                // Layer by layer, channels-last.
+                let mut h = to_channels_last(&x);
+                let mut layers = Vec::new();
+                for (w, b, s) in &cl.convs {
+                    let conv = |h: &Tensor| h.conv2d(w, Some(b), [*s, *s], [0, 0], [1, 1], 1).relu();
+                    layers.push(format!("{:.3}", time_ms(|| drop(conv(&h)))));
+                    h = conv(&h);
+                }
+                // The same convolutions as one im2col and one matmul each (NCHW).
+                let mut h2 = x.shallow_clone();
+                let mut unfolded = Vec::new();
+                for (w, b, s) in &nchw.convs {
+                    let k = w.size()[2];
+                    let conv = |h: &Tensor| {
+                        let (hh, ww) = (h.size()[2], h.size()[3]);
+                        let cols = h.im2col([k, k], [1, 1], [0, 0], [*s, *s]);
+                        let out = w.view([w.size()[0], -1]).matmul(&cols) + b.view([1, -1, 1]);
+                        out.view([h.size()[0], w.size()[0], (hh - k) / s + 1, (ww - k) / s + 1]).relu()
+                    };
+                    unfolded.push(format!("{:.3}", time_ms(|| drop(conv(&h2)))));
+                    h2 = conv(&h2);
+                }
+                println!("  threads {threads}: im2col convolutions {} ms", unfolded.join(" "));
+                let flat = h.contiguous().flatten(1, -1);
+                let (w, b) = cl.feature.as_ref().unwrap();
+                layers.push(format!("{:.3}", time_ms(|| drop(flat.linear(w, Some(b)).relu()))));
+                let mut cold = Vec::new();
+                for _ in 0..20 {
+                    let _ = evict.fill_(1.0);
+                    let t = std::time::Instant::now();
+                    let _ = flat.linear(w, Some(b)).relu();
+                    cold.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                cold.sort_by(f64::total_cmp);
+                let f = flat.linear(w, Some(b)).relu();
+                layers.push(format!("{:.3}", time_ms(|| drop(cl.heads(&f)))));
+                let eval = time_ms(|| drop(tch::no_grad(|| p.forward_t(&x, false))));
+                let folded = time_ms(|| drop(nchw.forward(&x)));
+                let last = time_ms(|| drop(cl.forward(&x)));
+                println!(
+                    "  threads {threads}, batch 2: forward_t {eval:.3} ms, folded NCHW {folded:.3} ms, folded \
+                     channels-last {last:.3} ms; its layers (conv 1-3, feature, heads) {} ms; feature layer after \
+                     evicting the caches {:.3} ms",
+                    layers.join(" "),
+                    cold[10]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn flop_count_of_the_thesis_network() {
+        let ss = forward_flops(&NetworkSpec::thesis(Representation::Ss, 1));
+        let convs = 2.0 * (35.0 * 63.0 * 32.0 * 25.0 + 16.0 * 30.0 * 64.0 * 512.0 + 14.0 * 28.0 * 64.0 * 576.0);
+        let heads = 2.0 * (2.0 * (128.0 * 64.0 + 64.0 * 64.0) + 64.0 * 19.0);
+        assert_eq!(ss, convs + 2.0 * 25_088.0 * 128.0 + heads);
+        assert!((ss / 1e6 - 70.3).abs() < 0.1, "{ss}");
+        let rgb_ss = forward_flops(&NetworkSpec::thesis(Representation::RgbSs, 1));
+        assert_eq!(rgb_ss - ss, 2.0 * 35.0 * 63.0 * 32.0 * 25.0 * 3.0, "three more input channels");
     }
 }

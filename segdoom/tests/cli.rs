@@ -201,6 +201,24 @@ fn bench_actor_reports_rates_and_wire_bytes() {
     assert!(rows[0]["wire_bytes_per_step"].is_null(), "the raw loop publishes nothing");
     let ss = rows[2]["wire_bytes_per_step"].as_f64().expect("bytes");
     assert!(ss > 50.0 && ss < 1024.0, "SS costs {ss} B per agent step on the wire");
+    // The ceiling, measured in the same run: a matmul peak, the network's
+    // FLOPs (70.3 M for SS at 144x256), and the achieved share of it.
+    let peak = doc["gemm_flops_per_second"].as_f64().expect("peak");
+    assert!(peak > 1e9 && peak < 1e14, "matmul peak {peak}");
+    assert!(doc["engine_ms_per_batch"].as_f64().expect("engine") > 0.0);
+    assert!(rows[0]["ceiling_steps_per_second"].is_null(), "the raw loop is the baseline");
+    let raw = rows[0]["steps_per_second"].as_f64().expect("raw");
+    let flops = rows[2]["forward_flops"].as_f64().expect("flops");
+    assert!((flops / 1e6 - 70.3).abs() < 0.1, "SS network: {flops} FLOPs");
+    assert!(rows[2]["forward_ms"].as_f64().expect("forward ms") > 0.0);
+    assert_eq!(rows[1]["forward_flops"].as_f64(), Some(0.0), "the random policy runs no network");
+    for r in &rows[1..] {
+        let ceiling = r["ceiling_steps_per_second"].as_f64().expect("ceiling");
+        assert!(ceiling > 0.0 && ceiling <= raw * (1.0 + 1e-9), "a ceiling above the raw loop: {r}");
+        let share = r["of_ceiling"].as_f64().expect("share");
+        let rate = r["steps_per_second"].as_f64().expect("rate");
+        assert!(share > 0.0 && (share - rate / ceiling).abs() < 1e-9, "{r}");
+    }
 }
 
 #[test]
