@@ -4,6 +4,7 @@
 //! epochs and thread count, measured in the same run on the same samples.
 
 use std::collections::BTreeMap;
+use std::path::Path;
 use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -60,6 +61,26 @@ pub struct LearnerBenchArgs {
     /// same samples and splits, side by side.
     #[arg(long)]
     recurrent: bool,
+    /// Time only the recurrent update against sb3-contrib's (implies
+    /// --recurrent; skips the memory table and the feed-forward rows).
+    #[arg(long)]
+    recurrent_only: bool,
+    /// Also profile SB3's PPO.train() once per row (torch.profiler: its time
+    /// in the convolution and GEMM kernels both sides run) and measure the
+    /// float32 matmul peak, for the update's GFLOP/s against it.
+    #[arg(long)]
+    profile: bool,
+}
+
+/// Where SB3's PPO.train() spends its time (one run under torch.profiler,
+/// which is slower than the timed rounds).
+#[derive(Debug, Serialize)]
+struct Sb3Profile {
+    profiled_wall_seconds: f64,
+    convolution_seconds: f64,
+    gemm_seconds: f64,
+    /// (convolution + GEMM) / profiled wall.
+    kernel_share: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -101,6 +122,10 @@ struct ThroughputRow {
     /// codec before `lz4-planar`, measured in the same rounds.
     bf16_decode_fraction_lz4: Option<f64>,
     bf16_samples_per_second_lz4: Option<f64>,
+    /// The float32 update's FLOP/s: forward and backward taken as 3x the
+    /// forward pass's FLOPs (`forward_flops`), per sample and epoch.
+    segdoom_flops_per_second: f64,
+    sb3_profile: Option<Sb3Profile>,
 }
 
 fn range(v: &[f64]) -> (f64, f64) {
@@ -243,18 +268,19 @@ fn throughput(
     std::fs::write(&case_file, case.to_string())?;
     std::fs::write(dir.path().join("ppo_sb3.py"), PPO_SB3)?;
     std::fs::write(dir.path().join("policy_torch.py"), POLICY_TORCH)?;
-    let sb3_seconds = || -> anyhow::Result<f64> {
+    let sb3_run = |case_file: &Path| -> anyhow::Result<serde_json::Value> {
         let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
             .arg(dir.path().join("ppo_sb3.py"))
-            .arg(&case_file)
+            .arg(case_file)
             .output()
             .context("cannot run the venv's python for SB3")?;
         if !out.status.success() {
             bail!("SB3 failed: {}", String::from_utf8_lossy(&out.stderr).trim());
         }
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("SB3 output")?;
-        v["train_seconds"].as_f64().context("train_seconds")
+        serde_json::from_slice(&out.stdout).context("SB3 output")
     };
+    let sb3_seconds =
+        || -> anyhow::Result<f64> { sb3_run(&case_file)?["train_seconds"].as_f64().context("train_seconds") };
 
     // Rounds of the three back to back, so drift of the machine's speed
     // reaches all three alike; each ratio compares runs of the same round.
@@ -282,6 +308,25 @@ fn throughput(
             lz4_wait.push(b.decode_seconds / b.seconds);
         }
     }
+    let sb3_profile = if args.profile {
+        tracing::info!("SB3 PPO.train() under torch.profiler");
+        let mut c = case.clone();
+        c["profile"] = serde_json::Value::Bool(true);
+        let file = dir.path().join("profile.json");
+        std::fs::write(&file, c.to_string())?;
+        let v = sb3_run(&file)?;
+        let num = |x: &serde_json::Value| x.as_f64().context("SB3's profile");
+        let wall = num(&v["profiled_wall_seconds"])?;
+        let (conv, gemm) = (num(&v["kernel_seconds"]["convolution"])?, num(&v["kernel_seconds"]["gemm"])?);
+        Some(Sb3Profile {
+            profiled_wall_seconds: wall,
+            convolution_seconds: conv,
+            gemm_seconds: gemm,
+            kernel_share: (conv + gemm) / wall,
+        })
+    } else {
+        None
+    };
     let some_median = |v: &[f64]| (!v.is_empty()).then(|| median(v));
     let ratios: Vec<f64> = ours.iter().zip(&sb3).map(|(o, s)| o / s).collect();
     let low_ratios: Vec<f64> = low.iter().zip(&sb3).map(|(o, s)| o / s).collect();
@@ -300,6 +345,8 @@ fn throughput(
         bf16_decode_fraction: median(&low_wait),
         bf16_decode_fraction_lz4: some_median(&lz4_wait),
         bf16_samples_per_second_lz4: some_median(&lz4_low),
+        segdoom_flops_per_second: 3.0 * segdoom_policy::net::forward_flops(spec) * median(&ours),
+        sb3_profile,
     })
 }
 
@@ -401,10 +448,17 @@ fn recurrent_throughput(
     let (mut ours, mut theirs, mut wait) = (Vec::new(), Vec::new(), Vec::new());
     for round in 0..args.repeat {
         tracing::info!(round = round + 1, of = args.repeat, "recurrent: segdoom, sb3-contrib");
+        // sb3-contrib first in every second round, so neither side always runs on
+        // the warmer machine.
+        if round % 2 == 1 {
+            theirs.push(samples / sb3_seconds()?);
+        }
         let u = timed()?;
         ours.push(samples / u.seconds);
         wait.push(u.decode_seconds / u.seconds);
-        theirs.push(samples / sb3_seconds()?);
+        if round % 2 == 0 {
+            theirs.push(samples / sb3_seconds()?);
+        }
     }
     let ratios: Vec<f64> = ours.iter().zip(&theirs).map(|(o, s)| o / s).collect();
     Ok(RecurrentRow {
@@ -418,6 +472,25 @@ fn recurrent_throughput(
         ratio_range: range(&ratios),
         decode_fraction: median(&wait),
     })
+}
+
+fn print_recurrent(r: &RecurrentRow, args: &LearnerBenchArgs) {
+    println!(
+        "recurrent (LSTM {}) {:<8} {:>7} samples, batch {}, {} epoch(s), median of {} rounds: sb3-contrib {:.0}/s, \
+         segdoom {:.0}/s, {:.2}x ({:.2}-{:.2}), decoding {:.1}%",
+        r.lstm_hidden,
+        r.representation,
+        r.samples,
+        args.batch,
+        args.epochs,
+        r.rounds,
+        r.sb3_contrib_samples_per_second,
+        r.segdoom_samples_per_second,
+        r.ratio,
+        r.ratio_range.0,
+        r.ratio_range.1,
+        100.0 * r.decode_fraction
+    );
 }
 
 /// SB3's side: the script the update test uses, and the torch network it
@@ -434,6 +507,19 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     tracing::info!(envs = args.envs, steps = args.rollout_steps, "collecting an SS rollout of real play");
     let ss_streams = collect(&game, Representation::Ss, args.envs, args.rollout_steps)?;
     let ss = NetworkSpec::thesis(Representation::Ss, 1).with_frame(game.height, game.width);
+    if args.recurrent_only {
+        tracing::info!("recurrent PPO update throughput, SS + LSTM 64");
+        let r = recurrent_throughput("SS+LSTM", &ss.clone().with_lstm(64), &ss_streams, &args)?;
+        if args.json {
+            let doc = serde_json::json!({
+                "recurrent": r, "batch": args.batch, "epochs": args.epochs, "torch_threads": tch::get_num_threads(),
+            });
+            println!("{}", serde_json::to_string_pretty(&doc)?);
+        } else {
+            print_recurrent(&r, &args);
+        }
+        return Ok(());
+    }
     let memory: Memory = rollout(&ss, &ss_streams, args.rollout_steps as usize)?.memory();
     tracing::info!("PPO update throughput, SS");
     let mut rows = vec![throughput("SS", &ss, &ss_streams, &args)?];
@@ -512,19 +598,35 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
         }
     }
     if let Some(r) = &recurrent {
+        print_recurrent(r, &args);
+    }
+    if args.profile {
+        let peak = crate::actor::gemm_peak(0.5);
         println!(
-            "recurrent (LSTM {}) {:<8} {:>7} samples: sb3-contrib {:.0}/s, segdoom {:.0}/s, {:.2}x ({:.2}-{:.2}), \
-             decoding {:.1}%",
-            r.lstm_hidden,
-            r.representation,
-            r.samples,
-            r.sb3_contrib_samples_per_second,
-            r.segdoom_samples_per_second,
-            r.ratio,
-            r.ratio_range.0,
-            r.ratio_range.1,
-            100.0 * r.decode_fraction
+            "float32 matmul peak (1024x1024, {} torch threads, measured now): {:.1} GFLOP/s",
+            tch::get_num_threads(),
+            peak / 1e9
         );
+        for r in &rows {
+            println!(
+                "{:<8} segdoom float32 update {:.1} GFLOP/s ({:.0} % of the matmul peak; fwd+bwd as 3x the forward FLOPs)",
+                r.representation,
+                r.segdoom_flops_per_second / 1e9,
+                100.0 * r.segdoom_flops_per_second / peak
+            );
+            if let Some(p) = &r.sb3_profile {
+                println!(
+                    "{:<8} SB3 PPO.train() profiled: {:.2} s, convolution kernels {:.2} s, GEMM {:.2} s: {:.0} % in the \
+                     kernels both sides run, so the same kernels with nothing around them would be {:.2}x SB3",
+                    r.representation,
+                    p.profiled_wall_seconds,
+                    p.convolution_seconds,
+                    p.gemm_seconds,
+                    100.0 * p.kernel_share,
+                    1.0 / p.kernel_share
+                );
+            }
+        }
     }
     println!("SB3 and segdoom train in float32; bf16 is segdoom with precision = \"bf16\" (SB3 has no such mode)");
     println!("decoding: share of each update spent turning stored frames into the minibatch tensor");

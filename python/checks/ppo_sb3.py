@@ -8,7 +8,8 @@ lets SB3 compute GAE and run PPO.train(), and saves the updated weights and
 SB3's advantages and returns for the Rust side to compare.
 
 With "time": true (segdoom bench learner) it also takes "batch_size" and
-"threads", and prints {"train_seconds": ...} for PPO.train() alone.
+"threads", and prints {"train_seconds": ...} for PPO.train() alone; with
+"profile": true it prints where PPO.train() spends its time instead.
 
 usage: ppo_sb3.py CASE.json
   {"weights", "rollout", "output", "n_envs", "n_steps", "hyper": {...}}
@@ -61,6 +62,37 @@ class Still(gym.Env):
         return np.zeros(self.observation_space.shape, np.float32), 0.0, False, False, {}
 
 
+# The kernels both sides share (oneDNN convolutions, MKL GEMMs) by aten op
+# name, forward and backward; everything else PPO.train() spends is outside
+# them (Python, the other ops, the profiler's own cost).
+KERNELS = {
+    "convolution": ("aten::mkldnn_convolution", "aten::convolution_backward", "aten::_convolution",
+                    "aten::mkldnn_convolution_backward"),
+    "gemm": ("aten::addmm", "aten::mm", "aten::bmm", "aten::matmul"),
+}
+
+
+def profile(model):
+    """PPO.train() under torch.profiler: seconds per kernel group (self CPU
+    time of the ops, every thread), the rest of the ops, and the wall time.
+    The wall time under the profiler is longer than without it."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        started = time.perf_counter()
+        model.train()
+        wall = time.perf_counter() - started
+    groups = {g: 0.0 for g in KERNELS}
+    ops = 0.0
+    for e in prof.key_averages():
+        seconds = e.self_cpu_time_total / 1e6
+        ops += seconds
+        for g, names in KERNELS.items():
+            if e.key in names:
+                groups[g] += seconds
+    return {"profiled_wall_seconds": wall, "op_seconds": ops, "kernel_seconds": groups}
+
+
 def main():
     case = json.load(open(sys.argv[1]))
     with safe_open(case["weights"], "pt") as f:
@@ -99,6 +131,9 @@ def main():
     advantages, returns = buf.advantages.copy(), buf.returns.copy()
     # No outputs, and no folder: configure(None, ...) would create /tmp/SB3-<date>.
     model.set_logger(Logger(folder=None, output_formats=[]))
+    if case.get("profile"):
+        print(json.dumps(profile(model)))
+        return
     started = time.perf_counter()
     model.train()
     if case.get("time"):
