@@ -536,11 +536,14 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     tracing::info!("PPO update throughput, RGB+SS");
     rows.push(throughput("RGB+SS", &rgb_ss, &rgb_ss_streams, &args)?);
     let mib = |b: usize| b as f64 / (1024.0 * 1024.0);
+    // The peak right after the update rounds, on the same threads.
+    let peak = args.profile.then(|| crate::actor::gemm_peak(0.5));
     if args.json {
         let doc = serde_json::json!({
             "memory": {"samples": memory.samples, "bytes": memory.bytes, "raw_uint8_bytes": memory.raw_uint8_bytes,
                        "sb3_float32_bytes": memory.sb3_float32_bytes},
             "throughput": rows, "recurrent": recurrent, "batch": args.batch, "epochs": args.epochs, "torch_threads": tch::get_num_threads(),
+            "gemm_flops_per_second": peak,
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
@@ -600,8 +603,7 @@ pub fn learner(args: LearnerBenchArgs) -> anyhow::Result<()> {
     if let Some(r) = &recurrent {
         print_recurrent(r, &args);
     }
-    if args.profile {
-        let peak = crate::actor::gemm_peak(0.5);
+    if let Some(peak) = peak {
         println!(
             "float32 matmul peak (1024x1024, {} torch threads, measured now): {:.1} GFLOP/s",
             tch::get_num_threads(),

@@ -222,6 +222,44 @@ fn bench_actor_reports_rates_and_wire_bytes() {
 }
 
 #[test]
+fn bench_learner_profiles_sb3_and_times_the_recurrent_update() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let small = ["--envs", "1", "--rollout-steps", "64", "--samples", "64", "--batch", "32", "--repeat", "1", "--json"];
+    let out = segdoom(&[&["bench", "learner", "--profile", "--recurrent"][..], &small[..]].concat(), &root);
+    assert!(out.status.success(), "{}", text(&out));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    let peak = doc["gemm_flops_per_second"].as_f64().expect("peak");
+    assert!(peak > 1e9 && peak < 1e14, "matmul peak {peak}");
+    let rows = doc["throughput"].as_array().expect("rows");
+    assert_eq!(rows.len(), 2, "SS and RGB+SS");
+    for r in rows {
+        // Our update's rate in FLOP/s: 3x the forward FLOPs per sample.
+        let flops = r["segdoom_flops_per_second"].as_f64().expect("flops");
+        let rate = r["segdoom_samples_per_second"].as_f64().expect("rate");
+        assert!(flops > 0.0 && flops < peak * 1.5 && (flops / rate / 3.0 - 70.3e6).abs() < 11e6, "{r}");
+        // SB3's time in the shared kernels: some, and less than all of it.
+        let p = &r["sb3_profile"];
+        let (conv, gemm) =
+            (p["convolution_seconds"].as_f64().expect("conv"), p["gemm_seconds"].as_f64().expect("gemm"));
+        let wall = p["profiled_wall_seconds"].as_f64().expect("wall");
+        assert!(conv > 0.0 && gemm > 0.0 && conv + gemm < wall, "{p}");
+        assert!((p["kernel_share"].as_f64().expect("share") - (conv + gemm) / wall).abs() < 1e-9, "{p}");
+    }
+    let rec = &doc["recurrent"];
+    assert_eq!(rec["lstm_hidden"].as_u64(), Some(64), "{rec}");
+    assert_eq!(rec["samples"].as_u64(), Some(64), "{rec}");
+    assert!(rec["ratio"].as_f64().expect("ratio") > 0.0, "{rec}");
+
+    // --recurrent-only: just that row.
+    let out = segdoom(&[&["bench", "learner", "--recurrent-only"][..], &small[..]].concat(), &root);
+    assert!(out.status.success(), "{}", text(&out));
+    let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+    assert!(
+        doc["throughput"].is_null() && doc["recurrent"]["sb3_contrib_samples_per_second"].as_f64().expect("rate") > 0.0
+    );
+}
+
+#[test]
 fn the_example_actor_config_runs() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let out = segdoom(
