@@ -192,7 +192,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             let config = segdoom_segmenter::serve::ServeConfig {
                 run: segdoom_common::keys::RunId::new(segdoom_cluster::eval::eval_run())?,
                 id: segdoom_common::keys::ComponentId::new("eval".to_string())?,
-                max_batch: 32,
+                // Only this evaluation's envs ask, one frame each per step:
+                // a batch of all of them is complete, and waiting for more
+                // would add max_wait to every step.
+                max_batch: (loaded.config.actor.envs as usize).max(1),
                 max_wait: std::time::Duration::from_millis(5),
                 stats_interval_s: 10.0,
                 max_requests: None,
