@@ -252,6 +252,9 @@ fn anchor_rows(frames: &Frames) -> anyhow::Result<Vec<Row>> {
             "thesis",
             m.getattr("bench_thesis_rle")?.call1((&ss, true))?.extract()?,
         ));
+        // The thesis also ran its RLE on RGB frames, flattened as stored
+        // (tab:mem-cmp's "RGB (RLE)": 140-157 % of raw, runs being short).
+        out.push(("rgb", "numpy rle".into(), "thesis", m.getattr("bench_thesis_rle")?.call1((&rgb,))?.extract()?));
         let methods: Vec<String> = m.getattr("available_sb3_methods")?.call0()?.extract()?;
         for method in methods {
             let r = m.getattr("bench_sb3")?.call1((&ss, &method))?.extract()?;

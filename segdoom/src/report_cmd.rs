@@ -198,7 +198,6 @@ const THESIS_IOU: [(&str, &str, f64, [f64; 13]); 5] = [
 /// (column, kind, codec, source).
 const MEMORY_COLUMNS: [(&str, &str, &str, &str); 5] = [
     ("RGB", "rgb", "raw", "segdoom"),
-    // The bench runs the thesis' numpy RLE on masks only.
     ("RGB (RLE)", "rgb", "numpy rle", "thesis"),
     ("SS", "mask", "raw", "segdoom"),
     ("SS (RLE)", "mask", "numpy rle", "thesis"),
@@ -1025,11 +1024,7 @@ fn memory_table(inputs: &Inputs, missing: &mut Missing) -> (String, Table) {
                             c.percent_of_rgb
                         )),
                         None => {
-                            let why = if *kind == "rgb" && codec.starts_with("numpy") {
-                                "the codec bench runs the thesis' numpy RLE on masks only".to_string()
-                            } else {
-                                format!("no {kind} {codec} ({source}) row in the codec bench output")
-                            };
+                            let why = format!("no {kind} {codec} ({source}) row in the codec bench output");
                             missing.add("memory", format!("{col} on {label}"), why);
                             r.push(format!("not measured · thesis {t}"));
                         }

@@ -78,6 +78,13 @@ fn record_then_bench_on_real_map1_frames() {
         assert!((1.0..=3.0).contains(&extra), "{ours} {} vs {numpy} {}", bytes(ours), bytes(numpy));
     }
     assert!(pct("segv1") < pct("rle4") && pct("rle4") < pct("rle"), "{rows:?}");
+    // The thesis' RLE on RGB frames too (its tab:mem-cmp "RGB (RLE)"):
+    // colour runs are short, so it costs many times the mask's.
+    let rgb_rle = rows
+        .iter()
+        .find(|r| r["kind"] == "rgb" && r["codec"] == "numpy rle" && r["source"] == "thesis")
+        .expect("rgb numpy rle row");
+    assert!(rgb_rle["bytes_per_frame"].as_f64().expect("number") > 10.0 * bytes("numpy rle"), "{rgb_rle}");
     assert!((pct("raw") - 100.0 / 3.0).abs() < 1e-9);
     // Every RGB codec is also read as channel planes, from the same bytes.
     for c in ["raw", "lz4", "lz4-planar"] {

@@ -152,11 +152,11 @@ fn smoke_pipeline_leaves_every_table_and_figure() {
         find(&miou, &[("map", map), ("source", "thesis")]);
     }
 
-    // Memory: Maps 1-3 GT and RT, the thesis' mask columns measured.
+    // Memory: Maps 1-3 GT and RT, every thesis column measured.
     let memory = csv(&report.join("tables/memory.csv"));
     for map in ["map1", "map2", "map3"] {
         for input in ["gt", "rt"] {
-            for col in ["RGB", "SS", "SS (RLE)", "SS (RLE-EX)"] {
+            for col in ["RGB", "RGB (RLE)", "SS", "SS (RLE)", "SS (RLE-EX)"] {
                 let r = find(&memory, &[("map", map), ("input", input), ("thesis_column", col)]);
                 assert_eq!(r["status"], "ok", "{r:?}");
                 assert!(r["bytes_per_frame"].parse::<f64>().unwrap() > 0.0, "{r:?}");
@@ -180,7 +180,8 @@ fn smoke_pipeline_leaves_every_table_and_figure() {
         .unwrap();
     let resumed = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "the resumed pipeline failed:\n{resumed}\n{}", logs_tail(&out));
-    for kept in ["train-ss", "train-rgb-ss", "dataset", "segmenter-train", "eval-ss-map2-rt", "bots-map1", "miou-map2"] {
+    for kept in ["train-ss", "train-rgb-ss", "dataset", "segmenter-train", "eval-ss-map2-rt", "bots-map1", "miou-map2"]
+    {
         assert!(resumed.contains(&format!("kept {kept} ")), "--resume ran {kept} again:\n{resumed}");
     }
     assert!(!resumed.contains("kept miou-map3 "), "--resume kept the step it had not finished:\n{resumed}");
