@@ -509,7 +509,10 @@ per-frame bytes of every codec (`segdoom codec bench`) measured on frames record
 at frame skip 1, scaled to the thesis' ~100,000 frames per 20 episodes (\"95K to 100K samples\"), in decimal \
 GB/MB as the thesis printed. Percentages are of raw RGB. The thesis' columns first (ours, then the thesis'), \
 then every codec we measured. The thesis' frames were 256x144; at another size (the smoke and short budgets \
-play 160x120) bytes scale with the pixels, so compare the percentages.";
+play 160x120) bytes scale with the pixels, so compare the percentages. RGB (RLE) is the thesis' numpy RLE on \
+each RGB frame flattened as stored (height, width, channel): every run costs a value and two indices, so where \
+colour runs are short it takes more than raw RGB, and its percentage also depends on the frame size (run lengths, \
+and 2-byte indices below 65,536 values a frame, 4-byte above).";
 
 type FragsOut = (Table, Table, Vec<BoxPlot>);
 
