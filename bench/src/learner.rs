@@ -72,15 +72,38 @@ pub struct LearnerBenchArgs {
     profile: bool,
 }
 
-/// Where SB3's PPO.train() spends its time (one run under torch.profiler,
-/// which is slower than the timed rounds).
+/// Where SB3's PPO.train() (or sb3-contrib's RecurrentPPO.train()) spends
+/// its time (one run under torch.profiler, which is slower than the timed
+/// rounds).
 #[derive(Debug, Serialize)]
 struct Sb3Profile {
     profiled_wall_seconds: f64,
     convolution_seconds: f64,
     gemm_seconds: f64,
+    /// torch.nn.LSTM's cell kernels (0 without an LSTM).
+    lstm_seconds: f64,
     /// (convolution + GEMM) / profiled wall.
     kernel_share: f64,
+    /// (convolution + GEMM + LSTM) / profiled wall.
+    kernel_share_with_lstm: f64,
+}
+
+impl Sb3Profile {
+    /// From the JSON `ppo_sb3.profile` prints.
+    fn parse(v: &serde_json::Value) -> anyhow::Result<Self> {
+        let num = |x: &serde_json::Value| x.as_f64().context("SB3's profile");
+        let wall = num(&v["profiled_wall_seconds"])?;
+        let k = &v["kernel_seconds"];
+        let (conv, gemm, lstm) = (num(&k["convolution"])?, num(&k["gemm"])?, num(&k["lstm"])?);
+        Ok(Self {
+            profiled_wall_seconds: wall,
+            convolution_seconds: conv,
+            gemm_seconds: gemm,
+            lstm_seconds: lstm,
+            kernel_share: (conv + gemm) / wall,
+            kernel_share_with_lstm: (conv + gemm + lstm) / wall,
+        })
+    }
 }
 
 #[derive(Debug, Serialize)]
@@ -96,6 +119,8 @@ struct RecurrentRow {
     ratio: f64,
     ratio_range: (f64, f64),
     decode_fraction: f64,
+    /// sb3-contrib's RecurrentPPO.train() under the profiler (--profile).
+    sb3_contrib_profile: Option<Sb3Profile>,
 }
 
 #[derive(Debug, Serialize)]
@@ -268,17 +293,7 @@ fn throughput(
     std::fs::write(&case_file, case.to_string())?;
     std::fs::write(dir.path().join("ppo_sb3.py"), PPO_SB3)?;
     std::fs::write(dir.path().join("policy_torch.py"), POLICY_TORCH)?;
-    let sb3_run = |case_file: &Path| -> anyhow::Result<serde_json::Value> {
-        let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
-            .arg(dir.path().join("ppo_sb3.py"))
-            .arg(case_file)
-            .output()
-            .context("cannot run the venv's python for SB3")?;
-        if !out.status.success() {
-            bail!("SB3 failed: {}", String::from_utf8_lossy(&out.stderr).trim());
-        }
-        serde_json::from_slice(&out.stdout).context("SB3 output")
-    };
+    let sb3_run = |case_file: &Path| python_json(&dir.path().join("ppo_sb3.py"), case_file, "SB3");
     let sb3_seconds =
         || -> anyhow::Result<f64> { sb3_run(&case_file)?["train_seconds"].as_f64().context("train_seconds") };
 
@@ -314,16 +329,7 @@ fn throughput(
         c["profile"] = serde_json::Value::Bool(true);
         let file = dir.path().join("profile.json");
         std::fs::write(&file, c.to_string())?;
-        let v = sb3_run(&file)?;
-        let num = |x: &serde_json::Value| x.as_f64().context("SB3's profile");
-        let wall = num(&v["profiled_wall_seconds"])?;
-        let (conv, gemm) = (num(&v["kernel_seconds"]["convolution"])?, num(&v["kernel_seconds"]["gemm"])?);
-        Some(Sb3Profile {
-            profiled_wall_seconds: wall,
-            convolution_seconds: conv,
-            gemm_seconds: gemm,
-            kernel_share: (conv + gemm) / wall,
-        })
+        Some(Sb3Profile::parse(&sb3_run(&file)?)?)
     } else {
         None
     };
@@ -432,18 +438,9 @@ fn recurrent_throughput(
     std::fs::write(dir.path().join("rppo_sb3.py"), RPPO_SB3)?;
     std::fs::write(dir.path().join("ppo_sb3.py"), PPO_SB3)?;
     std::fs::write(dir.path().join("policy_torch.py"), POLICY_TORCH)?;
-    let sb3_seconds = || -> anyhow::Result<f64> {
-        let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
-            .arg(dir.path().join("rppo_sb3.py"))
-            .arg(&case_file)
-            .output()
-            .context("cannot run the venv's python for sb3-contrib")?;
-        if !out.status.success() {
-            bail!("sb3-contrib failed: {}", String::from_utf8_lossy(&out.stderr).trim());
-        }
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("sb3-contrib output")?;
-        v["train_seconds"].as_f64().context("train_seconds")
-    };
+    let sb3_run = |case_file: &Path| python_json(&dir.path().join("rppo_sb3.py"), case_file, "sb3-contrib");
+    let sb3_seconds =
+        || -> anyhow::Result<f64> { sb3_run(&case_file)?["train_seconds"].as_f64().context("train_seconds") };
     let samples = (n * args.epochs as usize) as f64;
     let (mut ours, mut theirs, mut wait) = (Vec::new(), Vec::new(), Vec::new());
     for round in 0..args.repeat {
@@ -460,6 +457,16 @@ fn recurrent_throughput(
             theirs.push(samples / sb3_seconds()?);
         }
     }
+    let sb3_contrib_profile = if args.profile {
+        tracing::info!("sb3-contrib RecurrentPPO.train() under torch.profiler");
+        let mut c = case.clone();
+        c["profile"] = serde_json::Value::Bool(true);
+        let file = dir.path().join("profile.json");
+        std::fs::write(&file, c.to_string())?;
+        Some(Sb3Profile::parse(&sb3_run(&file)?)?)
+    } else {
+        None
+    };
     let ratios: Vec<f64> = ours.iter().zip(&theirs).map(|(o, s)| o / s).collect();
     Ok(RecurrentRow {
         representation: name,
@@ -471,6 +478,7 @@ fn recurrent_throughput(
         ratio: median(&ratios),
         ratio_range: range(&ratios),
         decode_fraction: median(&wait),
+        sb3_contrib_profile,
     })
 }
 
@@ -491,6 +499,38 @@ fn print_recurrent(r: &RecurrentRow, args: &LearnerBenchArgs) {
         r.ratio_range.1,
         100.0 * r.decode_fraction
     );
+    if let Some(p) = &r.sb3_contrib_profile {
+        println!(
+            "recurrent (LSTM {}) sb3-contrib RecurrentPPO.train() profiled: {:.2} s, convolution kernels {:.2} s, GEMM \
+             {:.2} s, LSTM cell kernels {:.2} s: {:.0} % in convolution + GEMM ({:.0} % with the LSTM's), so the same \
+             kernels with nothing around them would be {:.2}x sb3-contrib ({:.2}x counting its LSTM kernels as work \
+             ours must do too); segdoom's ratio is {:.0} % ({:.0} %) of that",
+            r.lstm_hidden,
+            p.profiled_wall_seconds,
+            p.convolution_seconds,
+            p.gemm_seconds,
+            p.lstm_seconds,
+            100.0 * p.kernel_share,
+            100.0 * p.kernel_share_with_lstm,
+            1.0 / p.kernel_share,
+            1.0 / p.kernel_share_with_lstm,
+            100.0 * r.ratio * p.kernel_share,
+            100.0 * r.ratio * p.kernel_share_with_lstm
+        );
+    }
+}
+
+/// Runs `script CASE` with the virtualenv's python and parses what it prints.
+fn python_json(script: &Path, case_file: &Path, who: &str) -> anyhow::Result<serde_json::Value> {
+    let out = Command::new(env!("SEGDOOM_PYTHON_EXE"))
+        .arg(script)
+        .arg(case_file)
+        .output()
+        .with_context(|| format!("cannot run the venv's python for {who}"))?;
+    if !out.status.success() {
+        bail!("{who} failed: {}", String::from_utf8_lossy(&out.stderr).trim());
+    }
+    serde_json::from_slice(&out.stdout).with_context(|| format!("{who} output"))
 }
 
 /// SB3's side: the script the update test uses, and the torch network it

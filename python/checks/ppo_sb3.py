@@ -69,11 +69,16 @@ KERNELS = {
     "convolution": ("aten::mkldnn_convolution", "aten::convolution_backward", "aten::_convolution",
                     "aten::mkldnn_convolution_backward"),
     "gemm": ("aten::addmm", "aten::mm", "aten::bmm", "aten::matmul"),
+    # torch.nn.LSTM's own cell kernels (sb3-contrib's RecurrentPPO; their
+    # matrix products are GEMM ops above). segdoom computes the cell from
+    # GEMMs and pointwise ops, so this is work both sides do, in other kernels.
+    "lstm": ("aten::lstm", "aten::mkldnn_rnn_layer", "aten::mkldnn_rnn_layer_backward",
+             "aten::_thnn_fused_lstm_cell", "aten::_thnn_fused_lstm_cell_backward_impl"),
 }
 
 
 def profile(model):
-    """PPO.train() under torch.profiler: seconds per kernel group (self CPU
+    """model.train() under torch.profiler: seconds per kernel group (self CPU
     time of the ops, every thread), the rest of the ops, and the wall time.
     The wall time under the profiler is longer than without it."""
     from torch.profiler import ProfilerActivity

@@ -13,7 +13,8 @@ draws for every epoch is pinned to the case's split_indices.
 usage: rppo_sb3.py CASE.json
   {"weights", "rollout", "output", "n_envs", "n_steps", "batch_size",
    "split_indices": [one per epoch], "hyper": {...},
-   "mode": "train" (default) | "forward", "time": bool, "threads": int}
+   "mode": "train" (default) | "forward", "time": bool, "profile": bool,
+   "threads": int}
 
 mode "train": rollout.safetensors holds obs [n_steps, n_envs, ...], actions,
   rewards, episode_starts, values, log_probs [n_steps, n_envs], hidden and
@@ -21,7 +22,8 @@ mode "train": rollout.safetensors holds obs [n_steps, n_envs, ...], actions,
   collect_rollouts stores it), last_values and dones [n_envs]. The output
   holds the updated weights under the loaded names, plus "sb3.advantages"
   and "sb3.returns" [n_steps, n_envs]. With "time": true it prints
-  {"train_seconds": ...} for train() alone and saves nothing.
+  {"train_seconds": ...} for train() alone and saves nothing; with "profile":
+  true it prints where train() spends its time (ppo_sb3.profile) instead.
 mode "forward": rollout.safetensors holds obs [T, n_envs, ...],
   episode_starts [T, n_envs] and the initial hidden and cell [n_envs, H]. The
   policy steps through time in eval mode as collect_rollouts does; the output
@@ -49,7 +51,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from torch import nn
 
 sys.path.insert(0, os.path.dirname(__file__))
-from ppo_sb3 import Still, ThesisExtractor  # noqa: E402
+from ppo_sb3 import Still, ThesisExtractor, profile  # noqa: E402
 
 
 class PinnedNumpy:
@@ -135,6 +137,9 @@ def train(case, spec, r):
     model.set_logger(Logger(folder=None, output_formats=[]))
     recurrent_buffers.np = pinned
     try:
+        if case.get("profile"):
+            print(json.dumps(profile(model)))
+            return
         started = time.perf_counter()
         model.train()
         seconds = time.perf_counter() - started

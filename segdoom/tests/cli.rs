@@ -256,6 +256,13 @@ fn bench_learner_profiles_sb3_and_times_the_recurrent_update() {
     assert_eq!(rec["lstm_hidden"].as_u64(), Some(64), "{rec}");
     assert_eq!(rec["samples"].as_u64(), Some(64), "{rec}");
     assert!(rec["ratio"].as_f64().expect("ratio") > 0.0, "{rec}");
+    // sb3-contrib's profile: its torch.nn.LSTM kernels found, beside the CNN's.
+    let p = &rec["sb3_contrib_profile"];
+    let secs = |k: &str| p[k].as_f64().unwrap_or_else(|| panic!("{k}: {p}"));
+    let (conv, gemm, lstm, wall) =
+        (secs("convolution_seconds"), secs("gemm_seconds"), secs("lstm_seconds"), secs("profiled_wall_seconds"));
+    assert!(conv > 0.0 && gemm > 0.0 && lstm > 0.0 && conv + gemm + lstm < wall, "{p}");
+    assert!((secs("kernel_share_with_lstm") - (conv + gemm + lstm) / wall).abs() < 1e-9, "{p}");
 
     // --recurrent-only: just that row.
     let out = segdoom(&[&["bench", "learner", "--recurrent-only"][..], &small[..]].concat(), &root);
