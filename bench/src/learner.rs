@@ -89,6 +89,20 @@ struct Sb3Profile {
 }
 
 impl Sb3Profile {
+    /// Runs `case` once more with `"profile": true` through `run` (its
+    /// script's runner).
+    fn measure(
+        case: &serde_json::Value,
+        dir: &Path,
+        run: &dyn Fn(&Path) -> anyhow::Result<serde_json::Value>,
+    ) -> anyhow::Result<Self> {
+        let mut c = case.clone();
+        c["profile"] = serde_json::Value::Bool(true);
+        let file = dir.join("profile.json");
+        std::fs::write(&file, c.to_string())?;
+        Self::parse(&run(&file)?)
+    }
+
     /// From the JSON `ppo_sb3.profile` prints.
     fn parse(v: &serde_json::Value) -> anyhow::Result<Self> {
         let num = |x: &serde_json::Value| x.as_f64().context("SB3's profile");
@@ -325,11 +339,7 @@ fn throughput(
     }
     let sb3_profile = if args.profile {
         tracing::info!("SB3 PPO.train() under torch.profiler");
-        let mut c = case.clone();
-        c["profile"] = serde_json::Value::Bool(true);
-        let file = dir.path().join("profile.json");
-        std::fs::write(&file, c.to_string())?;
-        Some(Sb3Profile::parse(&sb3_run(&file)?)?)
+        Some(Sb3Profile::measure(&case, dir.path(), &sb3_run)?)
     } else {
         None
     };
@@ -459,11 +469,7 @@ fn recurrent_throughput(
     }
     let sb3_contrib_profile = if args.profile {
         tracing::info!("sb3-contrib RecurrentPPO.train() under torch.profiler");
-        let mut c = case.clone();
-        c["profile"] = serde_json::Value::Bool(true);
-        let file = dir.path().join("profile.json");
-        std::fs::write(&file, c.to_string())?;
-        Some(Sb3Profile::parse(&sb3_run(&file)?)?)
+        Some(Sb3Profile::measure(&case, dir.path(), &sb3_run)?)
     } else {
         None
     };
