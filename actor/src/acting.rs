@@ -10,6 +10,7 @@ use segdoom_proto::v1::PolicyWeights;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
+use crate::central::Client;
 use crate::env::EnvObs;
 use crate::{Error, Result};
 
@@ -33,6 +34,25 @@ pub struct Choice {
     pub log_prob: f32,
     /// The policy's value estimate of the observation.
     pub value: f32,
+    /// The `(epoch, version)` of the weights that chose it: the acting
+    /// weights, or under central inference the service's (these or newer).
+    pub at: (u64, u64),
+}
+
+/// What the network made of a batch of observations, in their order.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Outputs {
+    /// `log_softmax` of the logits, `num_actions` per observation.
+    pub log_probs: Vec<f32>,
+    /// The value estimates.
+    pub values: Vec<f32>,
+    /// A recurrent network's LSTM state after the step, `lstm_hidden`
+    /// floats of h per observation (empty feed-forward).
+    pub next_h: Vec<f32>,
+    /// The same of c.
+    pub next_c: Vec<f32>,
+    /// The `(epoch, version)` of the weights that produced them.
+    pub at: (u64, u64),
 }
 
 /// One environment's LSTM state as host rows: `h` and `c`, `lstm_hidden`
@@ -142,6 +162,10 @@ pub enum Acting {
         /// When weights within the jump bounds last arrived (taken or
         /// not): see [`LINEAGE_SILENCE`].
         heard: Instant,
+        /// Central inference (`inference = "central"`): the service that
+        /// runs every forward pass instead of `frozen`. The weights still
+        /// apply here, so versions, checks and lineage are the same.
+        remote: Option<Box<Client>>,
     },
     /// Random actions.
     Random {
@@ -172,9 +196,40 @@ impl Acting {
                     rngs: Vec::new(),
                     lstm: Vec::new(),
                     heard: Instant::now(),
+                    remote: None,
                 }
             }
         })
+    }
+
+    /// Runs every forward pass on the central inference service `client`
+    /// from now on (a random policy has none to run).
+    pub fn use_central(&mut self, client: Client) {
+        if let Self::Network { remote, .. } = self {
+            *remote = Some(Box::new(client));
+        }
+    }
+
+    /// The local network's outputs for a batch: `states` are the rows' LSTM
+    /// states before the step (h, c; recurrent networks, which then also
+    /// give the states after it), `starts` zero a row's state inside the
+    /// step. What the central inference service runs for its requests; an
+    /// actor uses [`Self::act`].
+    pub fn evaluate(&self, obs: &[&EnvObs], starts: &[bool], states: Option<(&[f32], &[f32])>) -> Result<Outputs> {
+        match self {
+            Self::Network { policy, frozen, scales, epoch, version, .. } => {
+                evaluate(policy, frozen, scales, obs, starts, states, (*epoch, *version))
+            }
+            Self::Random { .. } => Err(Error::Config("a random policy has no network to evaluate".into())),
+        }
+    }
+
+    /// The network spec acting (None when random).
+    pub fn spec(&self) -> Option<&NetworkSpec> {
+        match self {
+            Self::Network { policy, .. } => Some(policy.spec()),
+            Self::Random { .. } => None,
+        }
     }
 
     /// The learner epoch of the weights acting now (0 until weights arrive;
@@ -248,58 +303,56 @@ impl Acting {
                 let log_prob = -(*num_actions as f32).ln();
                 Ok(obs
                     .iter()
-                    .map(|_| Choice { action: (rng.next_u64() % *num_actions as u64) as usize, log_prob, value: 0.0 })
+                    .map(|_| Choice {
+                        action: (rng.next_u64() % *num_actions as u64) as usize,
+                        log_prob,
+                        value: 0.0,
+                        at: (0, 0),
+                    })
                     .collect())
             }
-            Self::Network { policy, frozen, scales, deterministic, seed, rngs, lstm, .. } => {
-                let x = Self::batch(policy, scales, obs)?;
-                let out = if policy.is_recurrent() {
-                    let (out, next) = Self::recurrent_step(policy, frozen, lstm, envs, &x, starts)?;
-                    Self::store_states(policy, lstm, envs, &next)?;
-                    out
-                } else {
-                    frozen.forward(&x)
+            Self::Network {
+                policy, frozen, scales, deterministic, seed, rngs, lstm, remote, epoch, version, ..
+            } => {
+                let hidden = policy.spec().lstm_hidden as usize;
+                let states = policy.is_recurrent().then(|| Self::gather(lstm, envs, hidden));
+                let states = states.as_ref().map(|(h, c)| (h.as_slice(), c.as_slice()));
+                let at = (*epoch, *version);
+                let out = match remote {
+                    Some(r) => r.act(policy.spec(), obs, starts, states, at)?,
+                    None => evaluate(policy, frozen, scales, obs, starts, states, at)?,
                 };
-                let cpu =
-                    |t: Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1));
-                let log_p = cpu(out.logits.log_softmax(-1, Kind::Float)).map_err(tch_err)?;
-                let values = cpu(out.values).map_err(tch_err)?;
+                if policy.is_recurrent() {
+                    let rows = out.next_h.chunks_exact(hidden).zip(out.next_c.chunks_exact(hidden));
+                    for (&env, (h, c)) in envs.iter().zip(rows) {
+                        lstm[env] = LstmRows { h: h.to_vec(), c: c.to_vec() };
+                    }
+                }
                 let n = policy.spec().num_actions as usize;
                 let mut choices = Vec::with_capacity(obs.len());
-                for (row, (&env, value)) in log_p.chunks_exact(n).zip(envs.iter().zip(values)) {
+                for (row, (&env, &value)) in out.log_probs.chunks_exact(n).zip(envs.iter().zip(&out.values)) {
                     while rngs.len() <= env {
                         let i = rngs.len() as u64;
                         rngs.push(SplitMix64(seed.wrapping_add(0x9e37_79b9_7f4a_7c15u64.wrapping_mul(i + 1))));
                     }
                     let action = if *deterministic { argmax(row) } else { sample(row, &mut rngs[env]) };
-                    choices.push(Choice { action, log_prob: row[action], value });
+                    choices.push(Choice { action, log_prob: row[action], value, at: out.at });
                 }
                 Ok(choices)
             }
         }
     }
 
-    /// One batched recurrent step of `envs` from their stored states:
-    /// the outputs and the states after it (nothing stored).
-    fn recurrent_step(
-        policy: &Policy,
-        frozen: &Inference,
-        lstm: &mut Vec<LstmRows>,
-        envs: &[usize],
-        x: &Tensor,
-        starts: &[bool],
-    ) -> Result<(segdoom_policy::PolicyOutput, LstmState)> {
-        let hidden = policy.spec().lstm_hidden as usize;
+    /// The stored LSTM states of `envs` as flat h and c rows (zeros for an
+    /// env not seen yet).
+    fn gather(lstm: &mut Vec<LstmRows>, envs: &[usize], hidden: usize) -> (Vec<f32>, Vec<f32>) {
         let (mut h, mut c) = (Vec::with_capacity(envs.len() * hidden), Vec::with_capacity(envs.len() * hidden));
         for &env in envs {
             let rows = Self::rows_of(lstm, env, hidden);
             h.extend_from_slice(&rows.h);
             c.extend_from_slice(&rows.c);
         }
-        let state = LstmState::from_rows(&h, &c, hidden, policy.device()).map_err(policy_err)?;
-        let flags: Vec<f32> = starts.iter().map(|&s| if s { 1.0 } else { 0.0 }).collect();
-        let starts = Tensor::from_slice(&flags).to_device(policy.device());
-        Ok(frozen.step(x, &state, &starts))
+        (h, c)
     }
 
     /// Env `env`'s stored state, zeros for an env not seen yet (grown so).
@@ -308,15 +361,6 @@ impl Acting {
             lstm.push(LstmRows { h: vec![0.0; hidden], c: vec![0.0; hidden] });
         }
         &lstm[env]
-    }
-
-    fn store_states(policy: &Policy, lstm: &mut [LstmRows], envs: &[usize], next: &LstmState) -> Result<()> {
-        let hidden = policy.spec().lstm_hidden as usize;
-        let (h, c) = next.to_rows().map_err(policy_err)?;
-        for ((&env, h), c) in envs.iter().zip(h.chunks_exact(hidden)).zip(c.chunks_exact(hidden)) {
-            lstm[env] = LstmRows { h: h.to_vec(), c: c.to_vec() };
-        }
-        Ok(())
     }
 
     /// Whether the acting network is recurrent (keeps LSTM states).
@@ -343,13 +387,20 @@ impl Acting {
     pub fn values(&self, obs: &[&EnvObs]) -> Result<Vec<f32>> {
         match self {
             Self::Random { .. } => Ok(vec![0.0; obs.len()]),
-            Self::Network { policy, frozen, scales, .. } => {
+            Self::Network { policy, frozen, scales, remote, epoch, version, .. } => {
                 if obs.is_empty() {
                     return Ok(Vec::new());
                 }
-                let x = Self::batch(policy, scales, obs)?;
-                let v = frozen.forward(&x).values;
-                Vec::<f32>::try_from(v.to_device(Device::Cpu)).map_err(tch_err)
+                let starts = vec![true; obs.len()];
+                let hidden = policy.spec().lstm_hidden as usize;
+                let zeros = vec![0.0; obs.len() * hidden];
+                let states = policy.is_recurrent().then_some((zeros.as_slice(), zeros.as_slice()));
+                let at = (*epoch, *version);
+                let out = match remote {
+                    Some(r) => r.act(policy.spec(), obs, &starts, states, at)?,
+                    None => evaluate(policy, frozen, scales, obs, &starts, states, at)?,
+                };
+                Ok(out.values)
             }
         }
     }
@@ -370,10 +421,17 @@ impl Acting {
             )));
         }
         match self {
-            Self::Network { policy, frozen, scales, lstm, .. } if policy.is_recurrent() && !obs.is_empty() => {
-                let x = Self::batch(policy, scales, obs)?;
-                let (out, _) = Self::recurrent_step(policy, frozen, lstm, envs, &x, starts)?;
-                Vec::<f32>::try_from(out.values.to_kind(Kind::Float).to_device(Device::Cpu)).map_err(tch_err)
+            Self::Network { policy, frozen, scales, lstm, remote, epoch, version, .. }
+                if policy.is_recurrent() && !obs.is_empty() =>
+            {
+                let hidden = policy.spec().lstm_hidden as usize;
+                let (h, c) = Self::gather(lstm, envs, hidden);
+                let at = (*epoch, *version);
+                let out = match remote {
+                    Some(r) => r.act(policy.spec(), obs, starts, Some((&h, &c)), at)?,
+                    None => evaluate(policy, frozen, scales, obs, starts, Some((&h, &c)), at)?,
+                };
+                Ok(out.values)
             }
             _ => self.values(obs),
         }
@@ -433,6 +491,53 @@ impl Acting {
         *heard = now;
         Ok(w.version)
     }
+}
+
+/// The frozen network's outputs for `obs` (see [`Acting::evaluate`]), made
+/// with the weights at `at`.
+fn evaluate(
+    policy: &Policy,
+    frozen: &Inference,
+    scales: &[f32],
+    obs: &[&EnvObs],
+    starts: &[bool],
+    states: Option<(&[f32], &[f32])>,
+    at: (u64, u64),
+) -> Result<Outputs> {
+    if starts.len() != obs.len() {
+        return Err(Error::Config(format!("{} episode starts for {} observations", starts.len(), obs.len())));
+    }
+    let x = Acting::batch(policy, scales, obs)?;
+    let cpu = |t: &Tensor| Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1));
+    let (out, next) = match (policy.is_recurrent(), states) {
+        (true, Some((h, c))) => {
+            let hidden = policy.spec().lstm_hidden as usize;
+            if h.len() != obs.len() * hidden || c.len() != h.len() {
+                return Err(Error::Config(format!(
+                    "LSTM states of {} and {} floats for {} observations of {hidden} units",
+                    h.len(),
+                    c.len(),
+                    obs.len()
+                )));
+            }
+            let state = LstmState::from_rows(h, c, hidden, policy.device()).map_err(policy_err)?;
+            let flags: Vec<f32> = starts.iter().map(|&s| if s { 1.0 } else { 0.0 }).collect();
+            let flags = Tensor::from_slice(&flags).to_device(policy.device());
+            let (out, next) = frozen.step(&x, &state, &flags);
+            (out, Some(next.to_rows().map_err(policy_err)?))
+        }
+        (true, None) => return Err(Error::Config("a recurrent network needs each row's LSTM state".into())),
+        (false, Some(_)) => return Err(Error::Config("LSTM states for a feed-forward network".into())),
+        (false, None) => (frozen.forward(&x), None),
+    };
+    let (next_h, next_c) = next.unwrap_or_default();
+    Ok(Outputs {
+        log_probs: cpu(&out.logits.log_softmax(-1, Kind::Float)).map_err(tch_err)?,
+        values: cpu(&out.values).map_err(tch_err)?,
+        next_h,
+        next_c,
+        at,
+    })
 }
 
 /// The factor of each input channel of `spec`'s images: what [`preprocess`]

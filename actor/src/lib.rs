@@ -26,6 +26,7 @@
 
 pub mod acting;
 pub mod actions;
+pub mod central;
 pub mod bots;
 pub mod env;
 pub mod game;

@@ -27,6 +27,7 @@ use zenoh::Wait;
 use zenoh::qos::CongestionControl;
 
 use crate::acting::{Acting, Choice, LstmRows, PolicyKind};
+use crate::central::{Client, InferenceMode};
 use crate::env::{EnvConfig, EnvObs, EpisodeStats};
 use crate::segment::{SegmentClient, SsSource};
 use crate::vec_env::{Outcome, VecEnv};
@@ -79,6 +80,15 @@ pub struct ActorConfig {
     /// `segdoom/<run>/capture/<id>` (RGB, ground-truth mask, action, reward,
     /// game variables) for episode logs (`segdoom recorder`); ViZDoom only.
     pub capture: bool,
+    /// Where the forward passes run: `local` (this actor's CPU or device)
+    /// or `central` (the learner's process answers `segdoom/<run>/act`,
+    /// batched over every actor, as SEED RL; for hosts whose actors have
+    /// no spare CPU, or a GPU beside the learner). Rollouts and actions are
+    /// the same either way.
+    pub inference: InferenceMode,
+    /// Central inference: seconds a request may wait for its answer (tried
+    /// 3 times before the step fails).
+    pub inference_timeout_s: f64,
     /// Recurrent PPO: an LSTM of this many units between the features and
     /// the policy and value heads, as sb3-contrib's `RecurrentPPO` with
     /// `shared_lstm = True` (one layer, shared by actor and critic; the
@@ -107,6 +117,8 @@ impl Default for ActorConfig {
             step_timeout_s: 60.0,
             stats_interval_s: 5.0,
             capture: false,
+            inference: InferenceMode::Local,
+            inference_timeout_s: 5.0,
             lstm_hidden: 0,
             env: EnvConfig::default(),
         }
@@ -131,6 +143,18 @@ impl Validate for ActorConfig {
         }
         if !self.step_timeout_s.is_finite() || self.step_timeout_s <= 0.0 {
             return Err(ConfigValue { field: "step_timeout_s", message: "must be positive (seconds)".into() });
+        }
+        if !(self.inference_timeout_s > 0.0 && self.inference_timeout_s <= 600.0) {
+            return Err(ConfigValue {
+                field: "inference_timeout_s",
+                message: format!("{}: use a positive number of seconds up to 600", self.inference_timeout_s),
+            });
+        }
+        if self.inference == InferenceMode::Central && self.policy == PolicyKind::Random {
+            return Err(ConfigValue {
+                field: "inference",
+                message: "central inference runs the network; a random policy has none (use local)".into(),
+            });
         }
         if !self.stats_interval_s.is_finite() || self.stats_interval_s <= 0.0 {
             return Err(ConfigValue { field: "stats_interval_s", message: "must be positive".into() });
@@ -211,14 +235,14 @@ fn bus_err(e: impl std::fmt::Display) -> Error {
 
 /// The newest weights message not yet looked at.
 #[derive(Debug, Clone, Default)]
-struct WeightsSlot(Arc<Mutex<Option<Vec<u8>>>>);
+pub(crate) struct WeightsSlot(Arc<Mutex<Option<Vec<u8>>>>);
 
 impl WeightsSlot {
-    fn put(&self, bytes: Vec<u8>) {
+    pub(crate) fn put(&self, bytes: Vec<u8>) {
         *self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner) = Some(bytes);
     }
 
-    fn take(&self) -> Option<Vec<u8>> {
+    pub(crate) fn take(&self) -> Option<Vec<u8>> {
         self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take()
     }
 }
@@ -335,13 +359,18 @@ pub fn run(
         }
     }
     let (envs, first) = VecEnv::start(&env, config.envs as usize, config.seed, config.max_restarts)?;
-    let acting = Acting::new(
+    let mut acting = Acting::new(
         config.policy,
         &envs.spec().clone().with_lstm(config.lstm_hidden),
         &config.device,
         config.seed,
         config.deterministic,
     )?;
+    if config.inference == InferenceMode::Central {
+        let timeout = Duration::from_secs_f64(config.inference_timeout_s);
+        acting.use_central(Client::new(session, &run, id.as_str(), timeout, 3)?);
+        tracing::info!(key = %keys::act(&run).map_err(bus_err)?, "forward passes run on the central inference service");
+    }
     if config.policy == PolicyKind::Network {
         tracing::info!(
             seed = config.seed,
@@ -504,7 +533,6 @@ impl ActorLoop<'_> {
 
     /// One batched choice for the ready environments, which then step.
     fn act(&mut self, ready: &[usize]) -> Result<()> {
-        let at = self.acting.at();
         let refs: Vec<&EnvObs> = ready.iter().map(|&i| &self.states[i].obs).collect();
         let starts: Vec<bool> = ready.iter().map(|&i| self.states[i].episode_start).collect();
         // A recurrent policy's states before this step (None feed-forward).
@@ -515,7 +543,9 @@ impl ActorLoop<'_> {
             self.states[i].dispatched = Some(Instant::now());
             self.states[i].acted_state = before;
             let obs = std::mem::take(&mut self.states[i].obs);
-            self.states[i].acted = Some((obs, choice, at));
+            // The weights that chose it: under central inference the
+            // service's, which may be newer than the ones applied here.
+            self.states[i].acted = Some((obs, choice, choice.at));
         }
         Ok(())
     }
@@ -788,7 +818,7 @@ fn component_stats(id: &ComponentId, r: &ActorReport) -> ComponentStats {
 /// `newer_than` (`(epoch, version)`), newest first (undecodable ones count as
 /// `(0, 0)`, so at the start they are still offered and their rejection is
 /// logged).
-fn query_latest(
+pub(crate) fn query_latest(
     session: &zenoh::Session,
     run: &RunId,
     timeout: Duration,

@@ -6,6 +6,7 @@
 
 use std::path::PathBuf;
 
+use segdoom_actor::central::{InferenceMode, ServeConfig};
 use segdoom_actor::service::{ActorConfig, ActorReport};
 use segdoom_common::keys::{ComponentId, RunId};
 use segdoom_common::shutdown::Shutdown;
@@ -57,18 +58,17 @@ pub struct LearnerRole {
     pub run_dir: PathBuf,
     /// Continue from `run_dir`'s checkpoint.
     pub resume: bool,
+    /// `inference = "central"`: the service the learner's process runs
+    /// beside it for every actor's forward passes.
+    pub central: Option<segdoom_actor::central::ServeConfig>,
 }
 
 /// Resolves the learner: its network comes from the actors' environment.
 pub fn learner(run: &RunConfig, config_toml: String, run_dir: PathBuf, resume: bool) -> Result<LearnerRole> {
-    Ok(LearnerRole {
-        config: run.learner.clone(),
-        run: RunId::new(run.run.clone())?,
-        spec: run.actor.spec()?,
-        config_toml,
-        run_dir,
-        resume,
-    })
+    let (run_id, spec) = (RunId::new(run.run.clone())?, run.actor.spec()?);
+    let central = (run.actor.inference == InferenceMode::Central)
+        .then(|| ServeConfig::new(run_id.clone(), spec.clone(), &run.learner.device));
+    Ok(LearnerRole { config: run.learner.clone(), run: run_id, spec, config_toml, run_dir, resume, central })
 }
 
 /// Runs an actor until `max_steps` per environment or shutdown (blocking).
@@ -81,8 +81,9 @@ pub fn run_actor(
     Ok(segdoom_actor::service::run(config, session, max_steps, shutdown)?)
 }
 
-/// Runs the learner until `total_steps` or shutdown (blocking); `on_update`
-/// sees every update.
+/// Runs the learner until `total_steps` or shutdown (blocking), with the
+/// central inference service beside it when the run asks for one;
+/// `on_update` sees every update.
 pub fn run_learner(
     role: &LearnerRole,
     session: &zenoh::Session,
@@ -97,7 +98,25 @@ pub fn run_learner(
         run_dir: &role.run_dir,
         resume: role.resume,
     };
-    Ok(segdoom_learner::service::run(job, session, shutdown, on_update)?)
+    let Some(central) = &role.central else {
+        return Ok(segdoom_learner::service::run(job, session, shutdown, on_update)?);
+    };
+    // The service stops once the learner has (its actors are done then).
+    let (stop, serving) = Shutdown::new();
+    std::thread::scope(|s| {
+        let service = std::thread::Builder::new()
+            .name("central-inference".into())
+            .spawn_scoped(s, || segdoom_actor::central::serve(session, central, &serving))
+            .map_err(|e| crate::Error::Run(format!("cannot start the central inference thread: {e}")))?;
+        let learned = segdoom_learner::service::run(job, session, shutdown, on_update);
+        stop.trigger();
+        match service.join() {
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => tracing::error!(error = %e, "central inference failed"),
+            Err(_) => tracing::error!("the central inference thread panicked"),
+        }
+        Ok(learned?)
+    })
 }
 
 #[cfg(test)]

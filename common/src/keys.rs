@@ -7,6 +7,7 @@
 //! | `segdoom/<run>/weights` | `PolicyWeights` (latest wins) |
 //! | `segdoom/<run>/weights/latest` | queryable, `PolicyWeights` |
 //! | `segdoom/<run>/segment` | queryable, `SegmentRequest` -> `SegmentReply` |
+//! | `segdoom/<run>/act` | queryable, `ActRequest` -> `ActReply` (central inference) |
 //! | `segdoom/<run>/episode/<id>` | `EpisodeSummary` |
 //! | `segdoom/<run>/capture/<id>` | `CaptureFrame` |
 //! | `segdoom/<run>/stats/<id>` | `ComponentStats` |
@@ -211,6 +212,11 @@ pub fn weights_latest(run: &RunId) -> Result<KeyExpr<'static>> {
 /// `segdoom/<run>/segment`.
 pub fn segment(run: &RunId) -> Result<KeyExpr<'static>> {
     key(format!("{ROOT}/{run}/segment"))
+}
+
+/// `segdoom/<run>/act`: central inference (the learner's process answers).
+pub fn act(run: &RunId) -> Result<KeyExpr<'static>> {
+    key(format!("{ROOT}/{run}/act"))
 }
 
 /// `segdoom/<run>/episode/<id>`.

@@ -6,7 +6,7 @@
 //! the CA, so a process without one cannot connect at all. Every role but
 //! the router is then a client of the router, because zenoh's access control
 //! runs in the router: [`access_control`] denies by default and lets only
-//! the learner put on `weights` or answer `weights/latest`, only actors put
+//! the learner put on `weights` or answer `weights/latest` and `act`, only actors put
 //! on `rollout/*`, and only each kind hold its own liveliness tokens. Ids within a kind still
 //! come from the key, as without TLS (actors' replicas share one
 //! certificate).
@@ -95,7 +95,8 @@ pub fn zenoh_settings(dir: &Path, role: Role) -> Result<Vec<(&'static str, Strin
 ///
 /// - every kind may subscribe, query, watch liveliness, and put and serve
 ///   its `stats`, `episode` and `capture` messages;
-/// - only the learner puts `weights` and serves `weights/latest`; only
+/// - only the learner puts `weights` and serves `weights/latest` and
+///   `act` (central inference runs in its process); only
 ///   actors put `rollout/*`; only segmenters serve `segment`; each kind
 ///   holds only its own liveliness tokens;
 /// - whatever the router lets in may go out to every certified role.
@@ -134,7 +135,8 @@ pub fn access_control() -> serde_json::Value {
         let extra: Option<(&[&str], Vec<String>)> = match kind {
             Role::Learner => Some((
                 &["put", "declare_queryable", "reply"],
-                vec!["segdoom/*/weights".into(), "segdoom/*/weights/latest".into()],
+                // segdoom/*/act: central inference runs in the learner's process.
+                vec!["segdoom/*/weights".into(), "segdoom/*/weights/latest".into(), "segdoom/*/act".into()],
             )),
             Role::Actor => Some((&["put"], vec!["segdoom/*/rollout/*".into()])),
             Role::Segmenter => Some((&["declare_queryable", "reply"], vec!["segdoom/*/segment".into()])),

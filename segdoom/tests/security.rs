@@ -228,6 +228,9 @@ fn tls_takes_only_certified_roles_and_enforces_who_puts_what() {
         "the learner's weights/latest went unanswered"
     );
     assert!(!answers(&actor, &observer, "segdoom/t/weights/latest", short), "an actor answered weights/latest");
+    // Central inference (segdoom/<run>/act) is served by the learner's process only.
+    assert!(answers(&learner, &actor, "segdoom/t/act", long), "the learner's act queryable went unanswered");
+    assert!(!answers(&actor, &observer, "segdoom/t/act", short), "an actor answered act");
     // Rollouts: an actor's reach the learner; the learner's or an
     // observer's on an actor's key reach no one.
     assert!(reaches(&actor, &learner, "segdoom/t/rollout/a1", long), "an actor's rollout did not arrive");

@@ -240,3 +240,53 @@ fn async_mode_learns_and_reports_policy_lag() {
     // falls more than max_policy_lag behind is dropped and counted.
     assert!(dropped > 0.0, "stale samples are dropped and counted: {dropped} beside {trained} trained");
 }
+
+/// `inference = "central"`: the learner's process runs every forward pass
+/// for the actors, and a seeded run is the same run as with local
+/// inference, update for update (the same batches reach the same network,
+/// and the actor samples with its own generators).
+#[test]
+fn central_inference_trains_the_same_run_as_local() {
+    let dir = tempfile::tempdir().unwrap();
+    let preset =
+        std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/cartpole.toml")).unwrap();
+    let mut curves = Vec::new();
+    for inference in ["local", "central"] {
+        let cfg = dir.path().join(format!("{inference}.toml"));
+        let body = preset
+            .replace("run = \"cartpole\"", &format!("run = \"cp-{inference}\""))
+            .replace("[actor]\n", &format!("[actor]\ninference = \"{inference}\"\n"));
+        std::fs::write(&cfg, body).unwrap();
+        let run_dir = dir.path().join(inference);
+        let out = segdoom(
+            &[
+                "train",
+                "--config",
+                cfg.to_str().unwrap(),
+                "--run-dir",
+                run_dir.to_str().unwrap(),
+                "--total-steps",
+                "8192",
+            ],
+            dir.path(),
+        );
+        let t = text(&out);
+        assert!(out.status.success(), "{t}");
+        if inference == "central" {
+            assert!(t.contains("forward passes run on the central inference service"), "{t}");
+            assert!(t.contains("central inference stopped"), "{t}");
+        }
+        let m = metrics(&run_dir);
+        // Every loss is a function of the rollouts (actions, log-probs,
+        // values): equal to the last bit only if the rollouts are.
+        let losses = ["train/approx_kl", "train/entropy_loss", "train/value_loss", "train/policy_gradient_loss"];
+        curves.push((losses.map(|c| m[c].clone()), m["rollout/ep_rew_mean"].clone()));
+    }
+    let ((local, local_return), (central, central_return)) = (&curves[0], &curves[1]);
+    assert_eq!(local[0].len(), 8192 / 256, "one row per update");
+    assert_eq!(local, central, "central inference changed the rollouts");
+    // ep_rew_mean averages the episode summaries that reached the learner
+    // by each update, which is timing (the same for two local runs).
+    let last = |r: &[Option<f64>]| r.iter().rev().find_map(|x| *x).unwrap();
+    assert!((last(local_return) - last(central_return)).abs() < 2.0, "{local_return:?} {central_return:?}");
+}
