@@ -52,7 +52,13 @@ pub struct ActorConfig {
     /// on-policy loop; `segdoom train` sets the learner's `n_steps`).
     pub rollout_steps: Option<u32>,
     /// How long the network waits for more environments to batch, in
-    /// milliseconds, once one is ready (random actions never wait).
+    /// milliseconds, once one is ready (random actions never wait). 0: act
+    /// at once on the envs that are ready; those that finish during a
+    /// forward pass share the next one. On 2 cores with 2 envs, 0 with one
+    /// torch thread made the thesis SS network act at 1.6-1.9x the steps/s
+    /// of a 2 ms wait on 2 threads (`segdoom bench actor`): one env's
+    /// engine steps while the other's forward pass runs, where a batch
+    /// made both wait for each other.
     pub batch_wait_ms: f64,
     /// Seeds the environments (env i gets seed + i), the random policy and
     /// the initial network.
@@ -63,9 +69,10 @@ pub struct ActorConfig {
     pub deterministic: bool,
     /// Inference device: `cpu`, `cuda`, `cuda:N` or `auto`.
     pub device: String,
-    /// libtorch's intra-op threads in this process [default: libtorch's, one
-    /// per core]. Set 1 when several processes share few cores: libtorch's
-    /// threads wait at every barrier for a peer another process holds.
+    /// libtorch's intra-op threads in this process [default: one per core
+    /// the environments leave free, at least 1 ([`Self::acting_threads`])].
+    /// Each engine keeps a core busy; libtorch threads beyond the rest spin
+    /// and wait at every barrier for a core an engine holds.
     pub torch_threads: Option<u32>,
     /// How long to wait at start for the latest weights, in milliseconds.
     pub weights_query_ms: u64,
@@ -105,7 +112,7 @@ impl Default for ActorConfig {
             id: None,
             envs: 4,
             chunk_steps: 128,
-            batch_wait_ms: 2.0,
+            batch_wait_ms: 0.0,
             rollout_steps: None,
             seed: 0,
             policy: PolicyKind::Network,
@@ -122,6 +129,21 @@ impl Default for ActorConfig {
             lstm_hidden: 0,
             env: EnvConfig::default(),
         }
+    }
+}
+
+impl ActorConfig {
+    /// libtorch's intra-op threads the actor acts with: `torch_threads`,
+    /// else one per core its engines leave free, at least one. (Measured on
+    /// 2 cores only: 2 envs act fastest on 1 thread; see `batch_wait_ms`.)
+    pub fn acting_threads(&self) -> u32 {
+        self.torch_threads.map_or_else(
+            || {
+                let cores = std::thread::available_parallelism().map_or(1, |n| n.get() as u32);
+                cores.saturating_sub(self.envs).max(1)
+            },
+            |n| n.max(1),
+        )
     }
 }
 
@@ -345,9 +367,7 @@ pub fn run(
         .wait()
         .map_err(bus_err)?;
 
-    if let Some(n) = config.torch_threads {
-        tch::set_num_threads(n.max(1) as i32);
-    }
+    tch::set_num_threads(config.acting_threads() as i32);
     tracing::info!(actor = %id, run = %run, envs = config.envs, "starting environments");
     let mut env = config.env.clone();
     if let EnvConfig::Doom(d) = &mut env {
@@ -844,6 +864,19 @@ mod tests {
     use super::*;
     use segdoom_common::config::parse_toml;
     use std::path::Path;
+
+    /// The engines keep their cores: libtorch gets the rest, at least one
+    /// thread, unless the config says otherwise.
+    #[test]
+    fn actors_leave_the_engines_their_cores() {
+        let cores = std::thread::available_parallelism().unwrap().get() as u32;
+        let with = |envs, torch_threads| ActorConfig { envs, torch_threads, ..ActorConfig::default() }.acting_threads();
+        assert_eq!(with(64, None), 1);
+        assert_eq!(with(1, None), (cores - 1).max(1));
+        assert_eq!(with(64, Some(3)), 3);
+        assert_eq!(with(2, Some(0)), 1);
+        assert_eq!(ActorConfig::default().batch_wait_ms, 0.0, "act at once on what is ready");
+    }
 
     /// The bytes a recurrent run's LSTM state adds to the wire: per env
     /// and chunk, h and c as packed floats. Prints bytes per step for a

@@ -52,8 +52,10 @@ pub struct ActorBenchArgs {
     /// Rows to measure (raw is always measured).
     #[arg(long, value_delimiter = ',', default_value = "random,rgb,ss,rgb_ss,ss_stack")]
     rows: Vec<String>,
-    /// libtorch's intra-op threads for the actor (and the matmul peak and
-    /// forward timings) [default: libtorch's, one per core].
+    /// libtorch's intra-op threads for the actor (and the forward timings)
+    /// [default: the actor's, one per core its envs leave free, at least 1].
+    /// The matmul peak always runs on every core: the ceiling is the
+    /// machine's.
     #[arg(long)]
     torch_threads: Option<u32>,
     /// How long a ready env waits for the others to share its forward pass,
@@ -263,10 +265,8 @@ fn parse_row(name: &str) -> anyhow::Result<(PolicyKind, Representation, &'static
 /// Runs the benchmark and prints the table.
 pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
     let game = game(&args)?;
-    if let Some(n) = args.torch_threads {
-        // As the actor sets it, before the first measurement.
-        tch::set_num_threads(n.max(1) as i32);
-    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get() as i32);
+    let acting_threads = actor_config(&game, &args, PolicyKind::Network, Representation::Ss).acting_threads() as i32;
     let rows: Vec<_> = args.rows.iter().map(|r| parse_row(r)).collect::<anyhow::Result<_>>()?;
     let run = RunId::new("bench")?;
     let bus = bus(&run)?;
@@ -276,6 +276,8 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
     for round in 0..args.repeat.max(1) {
         tracing::info!(round = round + 1, of = args.repeat, "raw vizdoom loop");
         raw.push(raw_loops(&game, &args, round)?);
+        // On every core (the actor sets its own threads when it starts).
+        tch::set_num_threads(cores);
         peaks.push(gemm_peak(0.5));
         for ((policy, repr, name), (rates, bytes)) in rows.iter().zip(measured.iter_mut()) {
             tracing::info!(round = round + 1, of = args.repeat, "{name}");
@@ -289,6 +291,7 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
     }
     // The peak: the best round's (other load on the cores only lowers it).
     let (raw_rate, peak) = (median(&raw), peaks.iter().copied().fold(0.0, f64::max));
+    tch::set_num_threads(acting_threads);
     let mut table = vec![Row {
         name: "raw vizdoom Python loop (baseline)".into(),
         steps_per_second: raw_rate,
@@ -326,7 +329,7 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
     if args.json {
         let doc = serde_json::json!({
             "wad": wad, "map": game.map, "bots": game.bots, "envs": args.envs,
-            "steps_per_env": args.steps, "repeat": args.repeat, "torch_threads": tch::get_num_threads(),
+            "steps_per_env": args.steps, "repeat": args.repeat, "torch_threads": acting_threads, "peak_threads": cores,
             "gemm_flops_per_second": peak, "gemm_runs": peaks, "engine_ms_per_batch": engine_ms, "rows": table,
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
@@ -337,11 +340,11 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
         game.map, game.bots, args.envs, args.steps, args.repeat
     );
     println!(
-        "engine {engine_ms:.2} ms per batched step of {} env(s); float32 matmul peak {:.1} GFLOP/s on {} torch \
-         thread(s) (measured now)",
+        "engine {engine_ms:.2} ms per batched step of {} env(s); float32 matmul peak {:.1} GFLOP/s on all {cores} \
+         core(s) (measured now); the actor ran {acting_threads} torch thread(s), batch wait {} ms",
         args.envs,
         peak / 1e9,
-        tch::get_num_threads()
+        actor_config(&game, &args, PolicyKind::Network, Representation::Ss).batch_wait_ms
     );
     println!();
     println!(

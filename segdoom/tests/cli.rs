@@ -213,6 +213,9 @@ fn bench_actor_reports_rates_and_wire_bytes() {
     let peak = doc["gemm_flops_per_second"].as_f64().expect("peak");
     assert!(peak > 1e9 && peak < 1e14, "matmul peak {peak}");
     assert!(doc["engine_ms_per_batch"].as_f64().expect("engine") > 0.0);
+    // The peak is the machine's (every core), whatever the actor runs on.
+    let (peak_threads, acting) = (doc["peak_threads"].as_u64().expect("cores"), doc["torch_threads"].as_u64());
+    assert!(acting.is_some_and(|t| t >= 1 && t <= peak_threads), "{acting:?} of {peak_threads}");
     assert!(rows[0]["ceiling_steps_per_second"].is_null(), "the raw loop is the baseline");
     let raw = rows[0]["steps_per_second"].as_f64().expect("raw");
     let flops = rows[2]["forward_flops"].as_f64().expect("flops");
