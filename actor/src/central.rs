@@ -27,7 +27,6 @@ use std::time::{Duration, Instant};
 use prost::Message;
 use serde::{Deserialize, Serialize};
 use zenoh::Wait;
-use zenoh::key_expr::KeyExpr;
 
 use segdoom_codec::{ImageCodec, decode_frame, encode_image};
 use segdoom_common::keys::{self, RunId};
@@ -37,6 +36,7 @@ use segdoom_policy::{NetworkSpec, Representation};
 use segdoom_proto::v1::{ActReply, ActRequest, EncodedFrame};
 
 use crate::acting::{Acting, Outputs, PolicyKind};
+use crate::ask::{Service, Verdict};
 use crate::env::EnvObs;
 use crate::service::{WeightsSlot, query_latest};
 use crate::{Error, Result};
@@ -68,12 +68,7 @@ pub const MAX_OBSERVATIONS: usize = 64;
 
 /// A handle on the central inference service, for one actor.
 pub struct Client {
-    session: zenoh::Session,
-    key: KeyExpr<'static>,
-    actor_id: String,
-    timeout: Duration,
-    attempts: u32,
-    next_id: AtomicU64,
+    service: Service,
 }
 
 impl Client {
@@ -87,14 +82,8 @@ impl Client {
         timeout: Duration,
         attempts: u32,
     ) -> Result<Self> {
-        Ok(Self {
-            session: session.clone(),
-            key: keys::act(run).map_err(|e| Error::Bus(e.to_string()))?,
-            actor_id: actor_id.to_string(),
-            timeout,
-            attempts: attempts.max(1),
-            next_id: AtomicU64::new(0),
-        })
+        let key = keys::act(run).map_err(|e| Error::Bus(e.to_string()))?;
+        Ok(Self { service: Service::new(session, key, actor_id, timeout, attempts) })
     }
 
     /// The service's outputs for `obs` (with `starts` and, recurrent, the
@@ -107,62 +96,45 @@ impl Client {
         states: Option<(&[f32], &[f32])>,
         at: (u64, u64),
     ) -> Result<Outputs> {
-        let request_id = self.next_id.fetch_add(1, Ordering::Relaxed);
-        let payload = request(spec, &self.actor_id, request_id, obs, starts, states, at)?.encode_to_vec();
-        let budget = Instant::now() + self.timeout * self.attempts;
-        let mut attempt = 0;
-        let mut last = String::from("no answer");
-        while attempt < self.attempts {
-            attempt += 1;
-            let replies = self
-                .session
-                .get(self.key.clone())
-                .payload(payload.clone())
-                .timeout(self.timeout)
-                .wait()
-                .map_err(|e| Error::Bus(e.to_string()))?;
-            let mut retry = false;
-            while let Ok(reply) = replies.recv() {
-                let Ok(sample) = reply.result() else { continue };
-                let Ok(r) = segdoom_proto::decode::<ActReply>(&sample.payload().to_bytes()) else {
-                    tracing::warn!(key = %self.key, "an undecodable act reply; waiting for another");
-                    continue;
-                };
-                if r.request_id != request_id {
-                    continue;
-                }
-                if r.error.starts_with(BEHIND) || r.error.starts_with(OVERLOADED) || r.error.starts_with(STOPPING) {
-                    tracing::debug!(key = %self.key, attempt, "{}", r.error);
-                    last.clone_from(&r.error);
-                    retry = true;
-                    break;
-                }
-                return outputs_of(r, spec, obs.len(), at);
+        let s = &self.service;
+        let request_id = s.request_id();
+        let payload = request(spec, &s.actor_id, request_id, obs, starts, states, at)?.encode_to_vec();
+        // "Behind" (weights on their way) and "overloaded" answers are
+        // asked again without using an attempt up.
+        let judge = |bytes: &[u8]| {
+            let Ok(r) = segdoom_proto::decode::<ActReply>(bytes) else {
+                tracing::warn!(key = %s.key, "an undecodable act reply; waiting for another");
+                return Verdict::Skip;
+            };
+            if r.request_id != request_id {
+                return Verdict::Skip;
             }
-            if Instant::now() >= budget {
-                break;
+            if r.error.starts_with(BEHIND) || r.error.starts_with(OVERLOADED) || r.error.starts_with(STOPPING) {
+                tracing::debug!(key = %s.key, "{}", r.error);
+                return Verdict::Again(r.error);
             }
-            if retry {
-                // Weights on their way or a full queue: not a lost attempt.
-                attempt -= 1;
-                std::thread::sleep(Duration::from_millis(2));
-                continue;
-            }
+            Verdict::Done(outputs_of(r, spec, obs.len(), at))
+        };
+        let silent = |attempt| {
             tracing::warn!(
-                key = %self.key,
+                key = %s.key,
                 attempt,
-                attempts = self.attempts,
+                attempts = s.attempts,
                 "no answer from the inference service within {:.1} s: is this run's learner running \
                  (it serves central inference)?",
-                self.timeout.as_secs_f64()
+                s.timeout.as_secs_f64()
             );
-        }
+        };
+        let last = match s.ask(&payload, Duration::from_millis(2), judge, silent)? {
+            Ok(outputs) => return outputs,
+            Err(last) => last,
+        };
         Err(Error::Bus(format!(
             "the central inference service on {} gave no outputs within {} attempts of {:.1} s (last: {last}); \
              start this run's learner, or set inference = \"local\" in [actor]",
-            self.key,
-            self.attempts,
-            self.timeout.as_secs_f64()
+            s.key,
+            s.attempts,
+            s.timeout.as_secs_f64()
         )))
     }
 }

@@ -26,8 +26,9 @@
 
 pub mod acting;
 pub mod actions;
-pub mod central;
+mod ask;
 pub mod bots;
+pub mod central;
 pub mod env;
 pub mod game;
 pub mod gym;

@@ -3,18 +3,15 @@
 //! mask, as the thesis' real-time agents did (there with one DeepLabV3 copy
 //! per environment; here one batched service for every actor).
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use prost::Message;
-use zenoh::Wait;
-use zenoh::key_expr::KeyExpr;
 
 use segdoom_codec::{ImageCodec, encode_image};
 use segdoom_common::keys::{self, RunId};
 use segdoom_proto::v1::{SegmentReply, SegmentRequest};
 
+use crate::ask::{Service, Verdict};
 use crate::{Error, Result};
 
 /// Where an SS observation comes from.
@@ -32,24 +29,20 @@ pub enum SsSource {
 /// A handle on the segmentation service, shared by an actor's environments.
 #[derive(Clone)]
 pub struct SegmentClient {
-    session: zenoh::Session,
-    key: KeyExpr<'static>,
-    actor_id: String,
-    timeout: Duration,
-    attempts: u32,
-    next_id: Arc<AtomicU64>,
+    service: Service,
 }
 
 impl std::fmt::Debug for SegmentClient {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SegmentClient").field("key", &self.key.as_str()).field("timeout", &self.timeout).finish()
+        let s = &self.service;
+        f.debug_struct("SegmentClient").field("key", &s.key.as_str()).field("timeout", &s.timeout).finish()
     }
 }
 
 /// Two handles are the same service when they ask the same key.
 impl PartialEq for SegmentClient {
     fn eq(&self, other: &Self) -> bool {
-        self.key == other.key
+        self.service.key == other.service.key
     }
 }
 
@@ -63,79 +56,59 @@ impl SegmentClient {
         timeout: Duration,
         attempts: u32,
     ) -> Result<Self> {
-        Ok(Self {
-            session: session.clone(),
-            key: keys::segment(run).map_err(|e| Error::Bus(e.to_string()))?,
-            actor_id: actor_id.to_string(),
-            timeout,
-            attempts: attempts.max(1),
-            next_id: Arc::new(AtomicU64::new(0)),
-        })
+        let key = keys::segment(run).map_err(|e| Error::Bus(e.to_string()))?;
+        Ok(Self { service: Service::new(session, key, actor_id, timeout, attempts) })
     }
 
     /// The predicted mask (`height x width` class ids) of one RGB frame
     /// (`height x width x 3`).
     pub fn segment(&self, rgb: &[u8], height: u32, width: u32) -> Result<Vec<u8>> {
-        let request_id = self.next_id.fetch_add(1, Ordering::Relaxed);
+        let s = &self.service;
+        let request_id = s.request_id();
         let payload = SegmentRequest {
-            actor_id: self.actor_id.clone(),
+            actor_id: s.actor_id.clone(),
             request_id,
             rgb: vec![encode_image(ImageCodec::Lz4, rgb, height, width, 3)?],
         }
         .encode_to_vec();
         // Overload replies do not use up attempts, but the whole wait stays
         // within what the attempts would have taken.
-        let budget = Instant::now() + self.timeout * self.attempts;
-        let mut attempt = 0;
-        while attempt < self.attempts {
-            attempt += 1;
-            let replies = self
-                .session
-                .get(self.key.clone())
-                .payload(payload.clone())
-                .timeout(self.timeout)
-                .wait()
-                .map_err(|e| Error::Bus(e.to_string()))?;
-            let mut overloaded = false;
-            while let Ok(reply) = replies.recv() {
-                let Ok(sample) = reply.result() else { continue };
-                let Ok(r) = segdoom_proto::decode::<SegmentReply>(&sample.payload().to_bytes()) else {
-                    tracing::warn!(key = %self.key, "an undecodable segment reply; waiting for another");
-                    continue;
-                };
-                if r.request_id != request_id {
-                    continue;
-                }
-                // An overloaded service (a full queue, a passed deadline)
-                // is asked again, as one that did not answer is.
-                if r.error.starts_with(OVERLOADED) {
-                    tracing::warn!(key = %self.key, attempt, "{}", r.error);
-                    overloaded = true;
-                    break;
-                }
-                return mask_of(&r, height, width);
+        let judge = |bytes: &[u8]| {
+            let Ok(r) = segdoom_proto::decode::<SegmentReply>(bytes) else {
+                tracing::warn!(key = %s.key, "an undecodable segment reply; waiting for another");
+                return Verdict::Skip;
+            };
+            if r.request_id != request_id {
+                return Verdict::Skip;
             }
-            if overloaded && Instant::now() < budget {
-                attempt -= 1;
-                std::thread::sleep(Duration::from_millis(50 + self.next_id.load(Ordering::Relaxed) % 200));
-                continue;
+            // An overloaded service (a full queue, a passed deadline) is
+            // asked again, as one that did not answer is.
+            if r.error.starts_with(OVERLOADED) {
+                tracing::warn!(key = %s.key, "{}", r.error);
+                return Verdict::Again(r.error);
             }
+            Verdict::Done(mask_of(&r, height, width))
+        };
+        let silent = |attempt| {
             tracing::warn!(
-                key = %self.key,
+                key = %s.key,
                 attempt,
-                attempts = self.attempts,
+                attempts = s.attempts,
                 "no mask from the segmentation service within {:.1} s: is `segdoom segmenter serve --run {}` \
                  running and reachable?",
-                self.timeout.as_secs_f64(),
-                segdoom_common::keys::parse(self.key.as_str()).map_or("RUN", |k| k.run)
+                s.timeout.as_secs_f64(),
+                segdoom_common::keys::parse(s.key.as_str()).map_or("RUN", |k| k.run)
             );
+        };
+        if let Ok(mask) = s.ask(&payload, Duration::from_millis(50 + request_id % 200), judge, silent)? {
+            return mask;
         }
         Err(Error::Segment(format!(
             "the segmentation service on {} did not answer (or was overloaded for) {} requests of {:.1} s each; \
              start `segdoom segmenter serve` for this run, or set ss_source = \"ground_truth\"",
-            self.key,
-            self.attempts,
-            self.timeout.as_secs_f64()
+            s.key,
+            s.attempts,
+            s.timeout.as_secs_f64()
         )))
     }
 }
