@@ -6,8 +6,8 @@
 //! actor steps its envs, then runs one batched forward pass while they
 //! wait, so with the engine at the raw loop's `R` steps/s (all envs
 //! together) and the network at `F` FLOPs a sample on a CPU of `P` FLOP/s
-//! (a large float32 matmul's rate, timed with tch on libtorch's threads,
-//! as the actor runs them, for 0.5 s a round: the best round) an agent
+//! (a large float32 matmul's rate, timed with tch on every core, for
+//! 0.5 s a round: the best round) an agent
 //! step costs at least `1/R + F/P` seconds: the ceiling is
 //! `1 / (1/R + F/P)` steps/s, whatever the number of envs (`n` envs: `n/R`
 //! engine plus `n F/P` network per batch).
@@ -20,6 +20,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use anyhow::{Context, bail};
 use pyo3::prelude::*;
 use segdoom_actor::acting::PolicyKind;
+use segdoom_actor::central::{InferenceMode, ServeConfig};
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
 use segdoom_actor::game::GameConfig;
 use segdoom_actor::service::{ActorConfig, ActorReport};
@@ -49,7 +50,9 @@ pub struct ActorBenchArgs {
     /// Measurements per row, interleaved; the median is reported.
     #[arg(long, default_value_t = 3)]
     repeat: u32,
-    /// Rows to measure (raw is always measured).
+    /// Rows to measure (raw is always measured); `ss_central` also runs SS
+    /// with `inference = "central"`, the service on a second session of
+    /// this process over loopback.
     #[arg(long, value_delimiter = ',', default_value = "random,rgb,ss,rgb_ss,ss_stack")]
     rows: Vec<String>,
     /// libtorch's intra-op threads for the actor (and the forward timings)
@@ -187,7 +190,7 @@ fn raw_loops(game: &GameConfig, args: &ActorBenchArgs, round: u32) -> anyhow::Re
 struct Bus {
     actor: zenoh::Session,
     received: Arc<AtomicU64>,
-    _counter: zenoh::Session,
+    counter: zenoh::Session,
     _subscriber: zenoh::pubsub::Subscriber<()>,
 }
 
@@ -208,7 +211,7 @@ fn bus(run: &RunId) -> anyhow::Result<Bus> {
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     // Let the two peers meet, so the first chunk has a subscriber.
     std::thread::sleep(std::time::Duration::from_millis(500));
-    Ok(Bus { actor, received, _counter: counter, _subscriber: subscriber })
+    Ok(Bus { actor, received, counter, _subscriber: subscriber })
 }
 
 fn actor_config(
@@ -235,14 +238,38 @@ fn actor_run(
     bus: &Bus,
     game: &GameConfig,
     args: &ActorBenchArgs,
-    policy: PolicyKind,
-    representation: Representation,
+    row: &RowKind,
     round: u32,
 ) -> anyhow::Result<(ActorReport, u64)> {
-    let config = ActorConfig { seed: u64::from(round) * 100, ..actor_config(game, args, policy, representation) };
+    let config = ActorConfig {
+        seed: u64::from(round) * 100,
+        inference: row.inference,
+        ..actor_config(game, args, row.policy, row.repr)
+    };
     let before = bus.received.load(Ordering::Relaxed);
     let (_trigger, shutdown) = Shutdown::new();
-    let report = segdoom_actor::service::run(&config, &bus.actor, Some(args.steps), &shutdown)?;
+    let report = if row.inference == InferenceMode::Central {
+        // The service on the other session (both act at version 0, the
+        // seeded network: no learner here).
+        let serve = ServeConfig::new(RunId::new(config.run.clone())?, config.env.spec()?, "cpu");
+        let (stop, serving) = Shutdown::new();
+        std::thread::scope(|s| {
+            let service = s.spawn(|| segdoom_actor::central::serve(&bus.counter, &serve, &serving));
+            // Let its queryable reach the actor's session.
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            let report = segdoom_actor::service::run(&config, &bus.actor, Some(args.steps), &shutdown);
+            stop.trigger();
+            let served = service.join().map_err(|_| anyhow::anyhow!("the inference service panicked"))??;
+            tracing::info!(
+                requests = served.requests,
+                largest_batch = served.largest_batch,
+                "central inference served"
+            );
+            anyhow::Ok(report?)
+        })?
+    } else {
+        segdoom_actor::service::run(&config, &bus.actor, Some(args.steps), &shutdown)?
+    };
     // Wait for the last chunk to arrive.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
     while bus.received.load(Ordering::Relaxed) - before < report.rollout_bytes && std::time::Instant::now() < deadline {
@@ -251,14 +278,28 @@ fn actor_run(
     Ok((report, bus.received.load(Ordering::Relaxed) - before))
 }
 
-fn parse_row(name: &str) -> anyhow::Result<(PolicyKind, Representation, &'static str)> {
+/// One row: who acts, on what, and where the forward passes run.
+#[derive(Debug, Clone, Copy)]
+struct RowKind {
+    policy: PolicyKind,
+    repr: Representation,
+    inference: InferenceMode,
+    name: &'static str,
+}
+
+fn parse_row(name: &str) -> anyhow::Result<RowKind> {
+    let (n, l) = (PolicyKind::Network, InferenceMode::Local);
+    let row = |policy, repr, inference, name| RowKind { policy, repr, inference, name };
     Ok(match name {
-        "random" => (PolicyKind::Random, Representation::Ss, "actor, random policy (SS on the wire)"),
-        "rgb" => (PolicyKind::Network, Representation::Rgb, "actor, thesis network, RGB"),
-        "ss" => (PolicyKind::Network, Representation::Ss, "actor, thesis network, SS"),
-        "rgb_ss" => (PolicyKind::Network, Representation::RgbSs, "actor, thesis network, RGB+SS"),
-        "ss_stack" => (PolicyKind::Network, Representation::SsStack, "actor, thesis network, SS(4)"),
-        other => bail!("unknown row {other:?}: use random, rgb, ss, rgb_ss, ss_stack"),
+        "random" => row(PolicyKind::Random, Representation::Ss, l, "actor, random policy (SS on the wire)"),
+        "rgb" => row(n, Representation::Rgb, l, "actor, thesis network, RGB"),
+        "ss" => row(n, Representation::Ss, l, "actor, thesis network, SS"),
+        "rgb_ss" => row(n, Representation::RgbSs, l, "actor, thesis network, RGB+SS"),
+        "ss_stack" => row(n, Representation::SsStack, l, "actor, thesis network, SS(4)"),
+        // The service on another session of this process, over loopback:
+        // what a round trip per step costs where the network is no faster.
+        "ss_central" => row(n, Representation::Ss, InferenceMode::Central, "actor, SS, central inference (loopback)"),
+        other => bail!("unknown row {other:?}: use random, rgb, ss, rgb_ss, ss_stack, ss_central"),
     })
 }
 
@@ -279,9 +320,10 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
         // On every core (the actor sets its own threads when it starts).
         tch::set_num_threads(cores);
         peaks.push(gemm_peak(0.5));
-        for ((policy, repr, name), (rates, bytes)) in rows.iter().zip(measured.iter_mut()) {
+        for (row, (rates, bytes)) in rows.iter().zip(measured.iter_mut()) {
+            let name = row.name;
             tracing::info!(round = round + 1, of = args.repeat, "{name}");
-            let (report, received) = actor_run(&bus, &game, &args, *policy, *repr, round)?;
+            let (report, received) = actor_run(&bus, &game, &args, row, round)?;
             if received != report.rollout_bytes {
                 bail!("{name}: published {} rollout bytes, the subscriber got {received}", report.rollout_bytes);
             }
@@ -302,7 +344,8 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
         ceiling_steps_per_second: None,
         of_ceiling: None,
     }];
-    for ((policy, repr, name), (rates, bytes)) in rows.iter().zip(measured) {
+    for (row, (rates, bytes)) in rows.iter().zip(measured) {
+        let (policy, repr, name) = (&row.policy, &row.repr, &row.name);
         let (flops, forward) = match policy {
             PolicyKind::Random => (0.0, None),
             PolicyKind::Network => {
