@@ -5,7 +5,7 @@
 use std::time::{Duration, Instant};
 
 use segdoom_policy::obs::preprocess;
-use segdoom_policy::{Inference, LstmState, NetworkSpec, Policy, Representation, SplitMix64};
+use segdoom_policy::{ActPrecision, Inference, LstmState, NetworkSpec, Policy, Representation, SplitMix64};
 use segdoom_proto::v1::PolicyWeights;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
@@ -140,6 +140,8 @@ pub enum Acting {
         /// ([`Policy::inference`]: batch norm folded, heads fused), rebuilt
         /// with each new weights.
         frozen: Box<Inference>,
+        /// The feature layer's weights in `frozen` (`act_precision`).
+        precision: ActPrecision,
         /// The factor of each input channel, as [`preprocess`] scales it.
         scales: Vec<f32>,
         /// Its version (0 = the seeded initialisation).
@@ -187,6 +189,7 @@ impl Acting {
                 let policy = Policy::new(spec.clone(), device, seed).map_err(policy_err)?;
                 Self::Network {
                     frozen: Box::new(policy.inference().map_err(policy_err)?),
+                    precision: ActPrecision::Float32,
                     scales: input_scales(spec).map_err(tch_err)?,
                     policy: Box::new(policy),
                     version: 0,
@@ -200,6 +203,16 @@ impl Acting {
                 }
             }
         })
+    }
+
+    /// Acts with the feature layer's weights in `precision` from now on
+    /// (int8: on the CPU only; a random policy has no network).
+    pub fn set_precision(&mut self, precision: ActPrecision) -> Result<()> {
+        if let Self::Network { policy, frozen, precision: p, .. } = self {
+            **frozen = policy.inference_as(precision).map_err(policy_err)?;
+            *p = precision;
+        }
+        Ok(())
     }
 
     /// Runs every forward pass on the central inference service `client`
@@ -446,7 +459,7 @@ impl Acting {
 
     /// [`Self::apply`] at `now` (tests move the clock).
     fn apply_at(&mut self, run: &str, message: &[u8], now: Instant) -> Result<u64, Rejected> {
-        let Self::Network { policy, frozen, version, epoch, heard, .. } = self else {
+        let Self::Network { policy, frozen, precision, version, epoch, heard, .. } = self else {
             return Ok(0);
         };
         let w: PolicyWeights = segdoom_proto::decode(message).map_err(|e| Rejected::Decode(e.to_string()))?;
@@ -484,7 +497,7 @@ impl Acting {
         if !fresh.is_finite() {
             return Err(Rejected::NonFinite(w.version));
         }
-        **frozen = fresh.inference().map_err(|e| Rejected::Weights(e.to_string()))?;
+        **frozen = fresh.inference_as(*precision).map_err(|e| Rejected::Weights(e.to_string()))?;
         **policy = fresh;
         *version = w.version;
         *epoch = w.epoch;
@@ -555,7 +568,7 @@ fn argmax(row: &[f32]) -> usize {
 }
 
 /// Inverse-CDF sampling from log-probabilities.
-fn sample(log_p: &[f32], rng: &mut SplitMix64) -> usize {
+pub fn sample(log_p: &[f32], rng: &mut SplitMix64) -> usize {
     let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
     let mut acc = 0.0;
     for (i, &lp) in log_p.iter().enumerate() {
@@ -757,6 +770,44 @@ mod tests {
 
     /// The batch is what `preprocess` makes of the observations' bytes,
     /// float for float.
+    #[test]
+    fn int8_acting_stays_int8_across_new_weights() {
+        let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 40);
+        let (mut f32_acting, mut int8) = (
+            Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap(),
+            Acting::new(PolicyKind::Network, &spec, "cpu", 3, false).unwrap(),
+        );
+        int8.set_precision(ActPrecision::Int8).unwrap();
+        let obs: Vec<EnvObs> = (0..4)
+            .map(|i| EnvObs {
+                input: (0..36 * 40).map(|j| ((j / 7 + i * 40) % 256) as u8).collect(),
+                ..EnvObs::default()
+            })
+            .collect();
+        let refs: Vec<&EnvObs> = obs.iter().collect();
+        // The values differ by the rounding of the feature layer only: by
+        // less than 5 % of their size.
+        let differ = |a: &Acting, b: &Acting| {
+            let (x, y) = (a.values(&refs).unwrap(), b.values(&refs).unwrap());
+            let size = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+            x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max) / size
+        };
+        let d0 = differ(&f32_acting, &int8);
+        assert!(d0 > 0.0 && d0 < 0.05, "int8 acts: {d0}");
+        // New weights keep the precision acting.
+        let trained = Policy::new(spec.clone(), Device::Cpu, 9).unwrap();
+        let message = weights("r", 1, &trained);
+        assert_eq!(f32_acting.apply("r", &message), Ok(1));
+        assert_eq!(int8.apply("r", &message), Ok(1));
+        let d1 = differ(&f32_acting, &int8);
+        assert!(d1 > 0.0 && d1 < 0.05 && d1 != d0, "still int8, on the new weights: {d1} (was {d0})");
+        int8.set_precision(ActPrecision::Float32).unwrap();
+        assert_eq!(differ(&f32_acting, &int8), 0.0, "float32 again: the same network");
+        // A random policy has no network to set.
+        let mut random = Acting::new(PolicyKind::Random, &spec, "cpu", 3, false).unwrap();
+        assert!(random.set_precision(ActPrecision::Int8).is_ok());
+    }
+
     #[test]
     fn batches_scale_the_bytes_as_preprocess() {
         for repr in [Representation::Ss, Representation::RgbSs, Representation::SsStack] {

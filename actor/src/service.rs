@@ -18,6 +18,7 @@ use segdoom_common::config::Validate;
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::presence::Presence;
 use segdoom_common::shutdown::Shutdown;
+use segdoom_policy::ActPrecision;
 use segdoom_proto::v1::{
     CaptureFrame, ComponentStats, EnvSteps, EpisodeSummary, GameVariables, PolicyWeights, RolloutChunk, Step,
     WeaponShare,
@@ -74,6 +75,12 @@ pub struct ActorConfig {
     /// Each engine keeps a core busy; libtorch threads beyond the rest spin
     /// and wait at every barrier for a core an engine holds.
     pub torch_threads: Option<u32>,
+    /// The acting network's feature-layer weights: `float32` (as trained)
+    /// or `int8` (CPU only: a quarter of the bytes that layer reads per
+    /// forward pass; on 2 AVX2 cores SS acts ~7 % faster, and on a trained
+    /// SS policy's own games its actions stay the float32 policy's within
+    /// issue 20's bounds: `segdoom bench actor --rows ss,ss_int8 --policy`).
+    pub act_precision: ActPrecision,
     /// How long to wait at start for the latest weights, in milliseconds.
     pub weights_query_ms: u64,
     /// Attempts to restart a failed environment before the actor gives up.
@@ -119,6 +126,7 @@ impl Default for ActorConfig {
             deterministic: false,
             device: "cpu".into(),
             torch_threads: None,
+            act_precision: ActPrecision::Float32,
             weights_query_ms: 2000,
             max_restarts: 3,
             step_timeout_s: 60.0,
@@ -135,7 +143,11 @@ impl Default for ActorConfig {
 impl ActorConfig {
     /// libtorch's intra-op threads the actor acts with: `torch_threads`,
     /// else one per core its engines leave free, at least one. (Measured on
-    /// 2 cores only: 2 envs act fastest on 1 thread; see `batch_wait_ms`.)
+    /// 2 cores only: 2 envs act fastest on 1 thread; see `batch_wait_ms`.
+    /// Running each env's forward pass on a thread of its own beside the
+    /// acting thread was tried there too and lost: 2 envs at ~380 against
+    /// ~540 steps/s, both forward passes and both engines competing for the
+    /// 2 cores, the engines' steps waiting behind the forward passes.)
     pub fn acting_threads(&self) -> u32 {
         self.torch_threads.map_or_else(
             || {
@@ -156,6 +168,12 @@ impl Validate for ActorConfig {
         }
         if !(1..=64).contains(&self.envs) {
             return Err(ConfigValue { field: "envs", message: format!("{}: use 1 to 64", self.envs) });
+        }
+        if self.act_precision == ActPrecision::Int8 && self.device != "cpu" && self.policy == PolicyKind::Network {
+            return Err(ConfigValue {
+                field: "act_precision",
+                message: format!("int8 acting runs on the CPU, not {}: use float32 there", self.device),
+            });
         }
         if self.rollout_steps == Some(0) {
             return Err(ConfigValue { field: "rollout_steps", message: "must be at least 1 (or left out)".into() });
@@ -386,6 +404,7 @@ pub fn run(
         config.seed,
         config.deterministic,
     )?;
+    acting.set_precision(config.act_precision)?;
     if config.inference == InferenceMode::Central {
         let timeout = Duration::from_secs_f64(config.inference_timeout_s);
         acting.use_central(Client::new(session, &run, id.as_str(), timeout, 3)?);
@@ -876,6 +895,15 @@ mod tests {
         assert_eq!(with(64, Some(3)), 3);
         assert_eq!(with(2, Some(0)), 1);
         assert_eq!(ActorConfig::default().batch_wait_ms, 0.0, "act at once on what is ready");
+        let int8 = |device: &str| ActorConfig {
+            act_precision: ActPrecision::Int8,
+            device: device.into(),
+            ..ActorConfig::default()
+        };
+        assert!(int8("cpu").validate().is_ok());
+        let err = int8("cuda").validate().unwrap_err().to_string();
+        assert!(err.contains("act_precision") && err.contains("float32"), "{err}");
+        assert_eq!(ActorConfig::default().act_precision, ActPrecision::Float32, "as trained, unless asked");
     }
 
     /// The bytes a recurrent run's LSTM state adds to the wire: per env

@@ -1,7 +1,7 @@
 """The baseline of `segdoom bench actor`: a plain `vizdoom` Python loop.
 
-The thesis game (DESIGN.md section 5): 256x144 RGB24, labels buffer on, HUD
-on, crosshair off, frame skip 4, 8 bots re-added after every new episode, the
+The thesis game (DESIGN.md section 5): 256x144 (or --width x --height) RGB24,
+labels buffer on, HUD on, crosshair off, frame skip 4, 8 bots re-added after every new episode, the
 agent respawned when dead, a uniformly random action of the 18-action set, and
 `get_state()` read every step (what any agent must do to see the frame). No
 mask, no policy, no bus: what segdoom's actor must keep up with.
@@ -34,7 +34,7 @@ def make_game(args):
     game = vzd.DoomGame()
     game.set_doom_scenario_path(args.wad)
     game.set_doom_map(args.map)
-    game.set_screen_resolution(vzd.ScreenResolution.RES_256X144)
+    game.set_screen_resolution(getattr(vzd.ScreenResolution, f"RES_{args.width}X{args.height}"))
     game.set_screen_format(vzd.ScreenFormat.RGB24)
     game.set_labels_buffer_enabled(True)
     game.set_render_hud(True)
@@ -65,6 +65,8 @@ def add_bots(game, n):
 def game_arguments(p):
     """The game flags make_game reads (shared with sb3_train.py)."""
     p.add_argument("--wad", required=True)
+    p.add_argument("--width", type=int, default=256)
+    p.add_argument("--height", type=int, default=144)
     p.add_argument("--map", default="MAP01")
     p.add_argument("--bots-cfg")
     p.add_argument("--bots", type=int, default=8)

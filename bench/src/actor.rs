@@ -27,7 +27,7 @@ use segdoom_actor::service::{ActorConfig, ActorReport};
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, RunId};
 use segdoom_common::shutdown::Shutdown;
-use segdoom_policy::Representation;
+use segdoom_policy::{ActPrecision, Agreement, Representation};
 use serde::Serialize;
 use zenoh::Wait;
 
@@ -52,7 +52,9 @@ pub struct ActorBenchArgs {
     repeat: u32,
     /// Rows to measure (raw is always measured); `ss_central` also runs SS
     /// with `inference = "central"`, the service on a second session of
-    /// this process over loopback.
+    /// this process over loopback; `ss_int8` and `rgb_ss_int8` act with
+    /// `act_precision = "int8"` and are also checked against float32 (see
+    /// `--policy`).
     #[arg(long, value_delimiter = ',', default_value = "random,rgb,ss,rgb_ss,ss_stack")]
     rows: Vec<String>,
     /// libtorch's intra-op threads for the actor (and the forward timings)
@@ -65,6 +67,17 @@ pub struct ActorBenchArgs {
     /// in ms [default: the actor's].
     #[arg(long)]
     batch_wait_ms: Option<f64>,
+    /// For the int8 rows' check: policies (`policy.safetensors` files, or
+    /// checkpoint directories holding one), comma-separated; each int8 row
+    /// takes the one of its network, which plays `--check-steps` steps of
+    /// the game, and its int8 copy is compared with it on every observation
+    /// [default: the seeded network, whose near-uniform actions make the
+    /// check weak].
+    #[arg(long, value_delimiter = ',')]
+    policy: Vec<std::path::PathBuf>,
+    /// Steps of the int8 check.
+    #[arg(long, default_value_t = 1000)]
+    check_steps: u32,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -105,9 +118,14 @@ pub(crate) fn gemm_peak(seconds: f64) -> f64 {
 
 /// Milliseconds of the acting forward pass of `spec` for `envs` samples
 /// (the median of rounds of 20 over about `seconds`).
-fn forward_ms(spec: &segdoom_policy::NetworkSpec, envs: u32, seconds: f64) -> anyhow::Result<f64> {
+fn forward_ms(
+    spec: &segdoom_policy::NetworkSpec,
+    precision: ActPrecision,
+    envs: u32,
+    seconds: f64,
+) -> anyhow::Result<f64> {
     let policy = segdoom_policy::Policy::new(spec.clone(), tch::Device::Cpu, 0)?;
-    let frozen = policy.inference()?;
+    let frozen = policy.inference_as(precision)?;
     let shape = [i64::from(envs), i64::from(spec.channels()), i64::from(spec.height), i64::from(spec.width)];
     let x = tch::Tensor::rand(shape, (tch::Kind::Float, tch::Device::Cpu));
     let _ = frozen.forward(&x);
@@ -161,6 +179,7 @@ fn raw_loops(game: &GameConfig, args: &ActorBenchArgs, round: u32) -> anyhow::Re
             .args(["--wad", &wad, "--map", &game.map])
             .args(["--bots", &game.bots.to_string(), "--timeout", &game.episode_timeout.to_string()])
             .args(["--steps", &args.steps.to_string(), "--warmup", "0"])
+            .args(["--width", &game.width.to_string(), "--height", &game.height.to_string()])
             .args(["--seed", &(round * 100 + i).to_string()]);
         if let Some(b) = &game.bots_cfg {
             cmd.arg("--bots-cfg").arg(b);
@@ -244,6 +263,7 @@ fn actor_run(
     let config = ActorConfig {
         seed: u64::from(round) * 100,
         inference: row.inference,
+        act_precision: row.precision,
         ..actor_config(game, args, row.policy, row.repr)
     };
     let before = bus.received.load(Ordering::Relaxed);
@@ -284,12 +304,15 @@ struct RowKind {
     policy: PolicyKind,
     repr: Representation,
     inference: InferenceMode,
+    precision: ActPrecision,
     name: &'static str,
 }
 
 fn parse_row(name: &str) -> anyhow::Result<RowKind> {
     let (n, l) = (PolicyKind::Network, InferenceMode::Local);
-    let row = |policy, repr, inference, name| RowKind { policy, repr, inference, name };
+    let row =
+        |policy, repr, inference, name| RowKind { policy, repr, inference, precision: ActPrecision::Float32, name };
+    let int8 = |repr, name| RowKind { precision: ActPrecision::Int8, ..row(n, repr, l, name) };
     Ok(match name {
         "random" => row(PolicyKind::Random, Representation::Ss, l, "actor, random policy (SS on the wire)"),
         "rgb" => row(n, Representation::Rgb, l, "actor, thesis network, RGB"),
@@ -299,7 +322,11 @@ fn parse_row(name: &str) -> anyhow::Result<RowKind> {
         // The service on another session of this process, over loopback:
         // what a round trip per step costs where the network is no faster.
         "ss_central" => row(n, Representation::Ss, InferenceMode::Central, "actor, SS, central inference (loopback)"),
-        other => bail!("unknown row {other:?}: use random, rgb, ss, rgb_ss, ss_stack, ss_central"),
+        "ss_int8" => int8(Representation::Ss, "actor, thesis network, SS, int8"),
+        "rgb_ss_int8" => int8(Representation::RgbSs, "actor, thesis network, RGB+SS, int8"),
+        other => {
+            bail!("unknown row {other:?}: use random, rgb, ss, rgb_ss, ss_stack, ss_central, ss_int8, rgb_ss_int8")
+        }
     })
 }
 
@@ -344,13 +371,19 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
         ceiling_steps_per_second: None,
         of_ceiling: None,
     }];
+    let mut checks = Vec::new();
+    for row in rows.iter().filter(|r| r.precision == ActPrecision::Int8) {
+        tracing::info!(steps = args.check_steps, "{}: int8 against float32 on the game's observations", row.name);
+        let (who, agreement) = int8_check(&game, &args, row.repr)?;
+        checks.push((row.name, who, agreement));
+    }
     for (row, (rates, bytes)) in rows.iter().zip(measured) {
         let (policy, repr, name) = (&row.policy, &row.repr, &row.name);
         let (flops, forward) = match policy {
             PolicyKind::Random => (0.0, None),
             PolicyKind::Network => {
                 let spec = actor_config(&game, &args, *policy, *repr).env.spec()?;
-                (segdoom_policy::net::forward_flops(&spec), Some(forward_ms(&spec, args.envs, 0.3)?))
+                (segdoom_policy::net::forward_flops(&spec), Some(forward_ms(&spec, row.precision, args.envs, 0.3)?))
             }
         };
         let ceiling = 1.0 / (1.0 / raw_rate + flops / peak);
@@ -374,6 +407,9 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
             "wad": wad, "map": game.map, "bots": game.bots, "envs": args.envs,
             "steps_per_env": args.steps, "repeat": args.repeat, "torch_threads": acting_threads, "peak_threads": cores,
             "gemm_flops_per_second": peak, "gemm_runs": peaks, "engine_ms_per_batch": engine_ms, "rows": table,
+            "int8_checks": checks.iter().map(|(name, policy, a)| serde_json::json!({
+                "row": name, "policy": policy, "agreement": a,
+            })).collect::<Vec<_>>(),
         });
         println!("{}", serde_json::to_string_pretty(&doc)?);
         return Ok(());
@@ -420,7 +456,80 @@ pub fn actor(args: ActorBenchArgs) -> anyhow::Result<()> {
         "targets: random policy >= 95% of the raw loop; SS <= 1024 B on the wire per agent step; \
          SS and RGB+SS >= 75% of the ceiling (2 envs)"
     );
+    if !checks.is_empty() {
+        println!();
+        println!(
+            "int8 against float32 on {} observations of the game, played by the float32 policy:",
+            args.check_steps
+        );
+        println!("{:<40} {:>10} {:>10} {:>8} {:>10}   policy", "", "mean KL", "max KL", "argmax", "max |dV|");
+        for (name, policy, a) in &checks {
+            println!(
+                "{name:<40} {:>10.2e} {:>10.2e} {:>7.1}% {:>10.4}   {policy}",
+                a.mean_kl,
+                a.max_kl,
+                100.0 * a.argmax,
+                a.max_value_diff
+            );
+        }
+        println!("targets: mean KL <= 1e-3 and argmax agreement >= 99% (issue 20)");
+    }
     Ok(())
+}
+
+/// The int8 check: the float32 policy plays `--check-steps` steps of the
+/// game (sampling its actions, one env), and its int8 copy is compared with
+/// it on every observation it saw.
+fn int8_check(game: &GameConfig, args: &ActorBenchArgs, repr: Representation) -> anyhow::Result<(String, Agreement)> {
+    let config = actor_config(game, args, PolicyKind::Network, repr);
+    let spec = config.env.spec()?;
+    let mut policy = None;
+    for path in &args.policy {
+        let file = if path.is_dir() { path.join("policy.safetensors") } else { path.clone() };
+        let p = segdoom_policy::Policy::load(&file, tch::Device::Cpu)
+            .with_context(|| format!("--policy {}", file.display()))?;
+        if *p.spec() == spec {
+            policy = Some((file.display().to_string(), p));
+            break;
+        }
+    }
+    if policy.is_none() && !args.policy.is_empty() {
+        tracing::warn!("no --policy has the {repr:?} row's network ({spec:?}): checking the seeded one");
+    }
+    let (who, policy) = match policy {
+        Some(found) => found,
+        None => (
+            "the seeded network (weak: near-uniform actions)".into(),
+            segdoom_policy::Policy::new(spec.clone(), tch::Device::Cpu, 0)?,
+        ),
+    };
+    let (reference, int8) = (policy.inference()?, policy.inference_as(ActPrecision::Int8)?);
+    let mut env = segdoom_actor::env::Env::start(&config.env, 7)?;
+    let mut obs = env.reset()?;
+    let (c, h, w) = (i64::from(spec.channels()), i64::from(spec.height), i64::from(spec.width));
+    let mut seen: Vec<u8> = Vec::new();
+    let mut rng = segdoom_policy::SplitMix64(7);
+    for _ in 0..args.check_steps {
+        let x = tch::Tensor::from_slice(&obs.input).view([1, c, h, w]);
+        let out = reference.forward(&segdoom_policy::obs::preprocess(&spec, &x));
+        let log_p: Vec<f32> = Vec::try_from(out.logits.log_softmax(-1, tch::Kind::Float).view(-1))?;
+        let action = segdoom_actor::acting::sample(&log_p, &mut rng);
+        seen.extend_from_slice(&obs.input);
+        obs = env.step(action)?.next;
+    }
+    let n = i64::from(args.check_steps);
+    let x = segdoom_policy::obs::preprocess(&spec, &tch::Tensor::from_slice(&seen).view([n, c, h, w]));
+    // In batches of 64: what acting's batches hold, and bounded memory.
+    let (mut want, mut got) = (Vec::new(), Vec::new());
+    for part in x.split(64, 0) {
+        want.push(reference.forward(&part));
+        got.push(int8.forward(&part));
+    }
+    let cat = |outs: &[segdoom_policy::PolicyOutput]| segdoom_policy::PolicyOutput {
+        logits: tch::Tensor::cat(&outs.iter().map(|o| o.logits.shallow_clone()).collect::<Vec<_>>(), 0),
+        values: tch::Tensor::cat(&outs.iter().map(|o| o.values.shallow_clone()).collect::<Vec<_>>(), 0),
+    };
+    Ok((who, segdoom_policy::agreement(&cat(&want), &cat(&got))?))
 }
 
 #[cfg(test)]

@@ -21,6 +21,21 @@ pub struct GameArgs {
     /// Bots in the deathmatch.
     #[arg(long, default_value_t = 8)]
     pub bots: u32,
+    /// Screen width and height, as in a run config's `[actor.env.game]`
+    /// (e.g. 160x120, to match a policy trained at that size) [default:
+    /// the thesis' 256x144].
+    #[arg(long, value_name = "WxH", value_parser = parse_resolution)]
+    pub resolution: Option<(u32, u32)>,
+}
+
+fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
+    let bad = || format!("{s:?}: use WIDTHxHEIGHT, e.g. 256x144");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    let (w, h) = (w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?);
+    if w == 0 || h == 0 {
+        return Err(bad());
+    }
+    Ok((w, h))
 }
 
 impl GameArgs {
@@ -32,6 +47,8 @@ impl GameArgs {
             let beside = wad.as_ref()?.parent()?.join("bots.cfg");
             beside.is_file().then_some(beside)
         });
-        GameConfig { wad, map: self.map.clone(), bots_cfg, bots: self.bots, ..GameConfig::default() }
+        let defaults = GameConfig::default();
+        let (width, height) = self.resolution.unwrap_or((defaults.width, defaults.height));
+        GameConfig { wad, map: self.map.clone(), bots_cfg, bots: self.bots, width, height, ..defaults }
     }
 }

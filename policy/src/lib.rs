@@ -24,10 +24,11 @@ mod convert;
 pub mod net;
 pub mod obs;
 mod omp;
+mod quant;
 pub mod spec;
 pub mod weights;
 
-pub use net::{Inference, LstmState, Policy, PolicyOutput, Precision};
+pub use net::{ActPrecision, Agreement, Inference, LstmState, Policy, PolicyOutput, Precision, agreement};
 pub use spec::{NetworkSpec, Representation};
 
 pub use segdoom_torchkit::{SplitMix64, bf16_bits};

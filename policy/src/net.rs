@@ -13,6 +13,7 @@
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 
+use crate::quant::Int8Linear;
 use crate::spec::{NetworkSpec, Representation, conv_out};
 use crate::{Error, Result};
 use segdoom_torchkit::SplitMix64;
@@ -129,6 +130,22 @@ impl Precision {
             other => other,
         }
     }
+}
+
+/// The feature layer's weights when acting ([`Policy::inference_as`]).
+/// Training always uses float32.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActPrecision {
+    /// float32, as trained (the default).
+    #[default]
+    Float32,
+    /// int8 rows with a float32 scale each, on the CPU: a quarter of the
+    /// bytes read at batch 1-2, where the layer is bound by memory
+    /// ([`crate::quant`]). Measured on the thesis network on 2 AVX2 cores
+    /// (`segdoom bench actor --rows ss,ss_int8`), with its agreement with
+    /// float32 on observations from real games.
+    Int8,
 }
 
 /// Whether this CPU computes bfloat16 natively (Linux: the `amx_bf16` or
@@ -620,6 +637,9 @@ pub struct Inference {
     convs: Vec<(Tensor, Tensor, i64)>,
     /// The folded feature layer (None: SB3's MLP policy, a flatten).
     feature: Option<(Tensor, Tensor)>,
+    /// The same with int8 weights (`ActPrecision::Int8`, CPU only), used
+    /// instead of `feature`.
+    feature_int8: Option<Int8Linear>,
     /// The LSTM: `[W_ih | W_hh]` (one matmul for both halves of the gates)
     /// and `b_ih + b_hh`.
     lstm: Option<(Tensor, Tensor)>,
@@ -681,12 +701,24 @@ impl Policy {
     /// A frozen float32 copy of this network for acting ([`Inference`]),
     /// from the weights and batch-norm statistics as they are now.
     pub fn inference(&self) -> Result<Inference> {
-        self.inference_with(true)
+        self.inference_with(true, ActPrecision::Float32)
     }
 
-    /// [`Policy::inference`] with the convolutions in NCHW or in
+    /// [`Policy::inference`] with the feature layer's weights in
+    /// `precision` (int8: on the CPU only).
+    pub fn inference_as(&self, precision: ActPrecision) -> Result<Inference> {
+        self.inference_with(true, precision)
+    }
+
+    /// [`Policy::inference_as`] with the convolutions in NCHW or in
     /// channels-last (the profile compares them).
-    fn inference_with(&self, channels_last: bool) -> Result<Inference> {
+    fn inference_with(&self, channels_last: bool, precision: ActPrecision) -> Result<Inference> {
+        if precision == ActPrecision::Int8 && self.device() != Device::Cpu {
+            return Err(Error::Spec(format!(
+                "int8 acting runs on the CPU, not {:?}: use act_precision = \"float32\" there",
+                self.device()
+            )));
+        }
         tch::no_grad(|| {
             let (convs, feature) = match &self.cnn {
                 Some(cnn) => {
@@ -714,9 +746,14 @@ impl Policy {
                 (block_diag(&p2, &v2), Tensor::cat(&[pb2, vb2], 0)),
                 (block_diag(&a, &v), Tensor::cat(&[ab, vb], 0)),
             ];
+            let feature_int8 = match (&feature, precision) {
+                (Some((w, b)), ActPrecision::Int8) => Some(Int8Linear::new(w, b)?),
+                _ => None,
+            };
             Ok(Inference {
                 convs,
                 feature,
+                feature_int8,
                 lstm,
                 heads,
                 num_actions: i64::from(self.spec.num_actions),
@@ -739,7 +776,12 @@ impl Inference {
             x = x.conv2d(w, Some(b), [*stride, *stride], [0, 0], [1, 1], 1);
             let _ = x.relu_();
         }
-        let mut x = x.contiguous().flatten(1, -1).linear(w, Some(b));
+        let x = x.contiguous().flatten(1, -1);
+        let mut x = match &self.feature_int8 {
+            // Only built from a valid float32 layer, for its input width.
+            Some(q) => q.forward(&x).unwrap_or_else(|_| x.linear(w, Some(b))),
+            None => x.linear(w, Some(b)),
+        };
         let _ = x.relu_();
         x
     }
@@ -834,6 +876,45 @@ pub fn forward_flops(spec: &NetworkSpec) -> f64 {
     let width = f64::from(spec.head_width);
     macs += 2.0 * (inputs * width + width * width) + width * (f64::from(spec.num_actions) + 1.0);
     2.0 * macs
+}
+
+/// How closely a network's action distributions follow a reference's on
+/// the same observations ([`agreement`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Agreement {
+    /// Observations compared.
+    pub samples: usize,
+    /// Mean of `KL(reference || other)` over them, in nats.
+    pub mean_kl: f64,
+    /// Its largest value.
+    pub max_kl: f64,
+    /// The fraction whose most likely action is the same.
+    pub argmax: f64,
+    /// The largest difference of the value estimates.
+    pub max_value_diff: f64,
+}
+
+/// [`Agreement`] of `other` with `reference`: issue 20 accepts a faster
+/// acting precision where mean KL <= 1e-3 and argmax agreement >= 99 %.
+pub fn agreement(reference: &PolicyOutput, other: &PolicyOutput) -> Result<Agreement> {
+    let (p, q) = (reference.logits.log_softmax(-1, Kind::Double), other.logits.log_softmax(-1, Kind::Double));
+    if p.size() != q.size() {
+        return Err(Error::Spec(format!("outputs of shapes {:?} and {:?}", p.size(), q.size())));
+    }
+    let kl = (p.exp() * (&p - &q)).sum_dim_intlist([-1i64].as_slice(), false, Kind::Double);
+    let same = p.argmax(-1, false).eq_tensor(&q.argmax(-1, false)).to_kind(Kind::Double);
+    let values = (reference.values.to_kind(Kind::Double) - other.values.to_kind(Kind::Double)).abs();
+    let n = kl.size().first().copied().unwrap_or(0);
+    if n == 0 {
+        return Err(Error::Spec("no observations to compare".into()));
+    }
+    Ok(Agreement {
+        samples: n as usize,
+        mean_kl: kl.mean(Kind::Double).f_double_value(&[])?,
+        max_kl: kl.max().f_double_value(&[])?,
+        argmax: same.mean(Kind::Double).f_double_value(&[])?,
+        max_value_diff: values.max().f_double_value(&[])?,
+    })
 }
 
 /// Categorical log-probabilities of `actions` under `logits`.
@@ -1066,7 +1147,7 @@ mod tests {
             let x = Tensor::rand([3, i64::from(spec.channels()), 72, 128], (Kind::Float, Device::Cpu));
             let want = tch::no_grad(|| p.forward_t(&x, false));
             for channels_last in [true, false] {
-                let got = p.inference_with(channels_last).unwrap().forward(&x);
+                let got = p.inference_with(channels_last, ActPrecision::Float32).unwrap().forward(&x);
                 assert_eq!(got.logits.size(), want.logits.size());
                 assert_eq!(got.values.size(), want.values.size());
                 let (dl, dv) = (rel_diff(&got.logits, &want.logits), rel_diff(&got.values, &want.values));
@@ -1100,6 +1181,53 @@ mod tests {
         assert!(rel_diff(&got_s.h, &want_s.h) < 1e-4 && rel_diff(&got_s.c, &want_s.c) < 1e-4);
         let zero = tch::no_grad(|| p.forward_t(&obs, false));
         assert!(rel_diff(&inf.forward(&obs).logits, &zero.logits) < 1e-4, "forward starts from the zero state");
+    }
+
+    /// Blocky class masks as a mask observation looks (regions of one
+    /// class), `n` of them, preprocessed for `spec`.
+    fn mask_like(spec: &NetworkSpec, n: i64) -> Tensor {
+        let c = i64::from(spec.channels());
+        let coarse = Tensor::randint(256, [n, c, 9, 16], (Kind::Float, Device::Cpu));
+        let full = coarse.upsample_nearest2d([i64::from(spec.height), i64::from(spec.width)], None, None);
+        crate::obs::preprocess(spec, &full.to_kind(Kind::Uint8))
+    }
+
+    #[test]
+    fn int8_acting_keeps_the_action_distribution() {
+        tch::manual_seed(11);
+        for repr in [Representation::Ss, Representation::RgbSs] {
+            let spec = NetworkSpec::thesis(repr, 1);
+            let p = Policy::new(spec.clone(), Device::Cpu, 5).unwrap();
+            randomise_batch_norm(&p);
+            // The seeded action head (gain 0.01) gives uniform actions, on
+            // which any precision agrees: scaled to a trained policy's (the
+            // thesis runs here reach ~2.6 nats of the 2.89 of 18 actions).
+            let vars = p.var_store().variables();
+            tch::no_grad(|| {
+                let mut w = vars["action_net.weight"].shallow_clone();
+                let _ = w.g_mul_scalar_(100.0);
+            });
+            let x = mask_like(&spec, 200);
+            let (f32_net, int8_net) = (p.inference().unwrap(), p.inference_as(ActPrecision::Int8).unwrap());
+            let (want, got) = (f32_net.forward(&x), int8_net.forward(&x));
+            let entropy = f64::try_from(entropy(&want.logits).mean(Kind::Float)).unwrap();
+            assert!(entropy < 2.75, "{repr:?}: the reference is as peaked as a trained one ({entropy:.2} nats)");
+            let a = agreement(&want, &got).unwrap();
+            // Issue 20's KL bound. Its argmax bound (99 %) is checked on real
+            // games with trained policies (`segdoom bench actor --rows
+            // ss_int8 --policy`, 99.4 % there): these random blocks and
+            // weights leave more near-ties between the two likeliest
+            // actions, which any rounding flips (97.5 % here).
+            assert!(a.mean_kl <= 1e-3 && a.argmax >= 0.95, "{repr:?}: {a:?}");
+            assert!(a.mean_kl > 0.0, "{repr:?}: the int8 layer ran ({a:?})");
+            assert_eq!(agreement(&want, &want).unwrap().mean_kl, 0.0);
+        }
+        // A network without a feature layer (SB3's MLP policy) has nothing
+        // to quantise: the same outputs.
+        let mlp = Policy::new(NetworkSpec::mlp(4, 2), Device::Cpu, 1).unwrap();
+        let v = Tensor::randn([5, 4], (Kind::Float, Device::Cpu));
+        let (a, b) = (mlp.inference().unwrap().forward(&v), mlp.inference_as(ActPrecision::Int8).unwrap().forward(&v));
+        assert!(a.logits.equal(&b.logits) && a.values.equal(&b.values));
     }
 
     /// Milliseconds per call of `f`, the median of 7 rounds of 20 calls.
@@ -1143,7 +1271,10 @@ mod tests {
             let p = Policy::new(spec.clone(), Device::Cpu, 1).unwrap();
             randomise_batch_norm(&p);
             let x = Tensor::rand([2, i64::from(spec.channels()), 144, 256], opts);
-            let (nchw, cl) = (p.inference_with(false).unwrap(), p.inference_with(true).unwrap());
+            let (nchw, cl) = (
+                p.inference_with(false, ActPrecision::Float32).unwrap(),
+                p.inference_with(true, ActPrecision::Float32).unwrap(),
+            );
             println!("{repr:?}: {:.1} MFLOP a sample", forward_flops(&spec) / 1e6);
             for threads in [1, 2] {
                 tch::set_num_threads(threads);

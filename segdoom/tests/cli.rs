@@ -196,12 +196,27 @@ fn actor_config_errors_name_the_file_and_field() {
 #[test]
 fn bench_actor_reports_rates_and_wire_bytes() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
-    let out = segdoom(&["bench", "actor", "--steps", "150", "--repeat", "1", "--rows", "random,ss", "--json"], &root);
+    let out = segdoom(
+        &[
+            "bench",
+            "actor",
+            "--steps",
+            "150",
+            "--repeat",
+            "1",
+            "--rows",
+            "random,ss,ss_int8",
+            "--check-steps",
+            "40",
+            "--json",
+        ],
+        &root,
+    );
     assert!(out.status.success(), "{}", text(&out));
     let doc: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert!(doc["wad"].as_str().expect("wad").ends_with("bots_deathmatch_map1.wad"), "the thesis Map 1 by default");
     let rows = doc["rows"].as_array().expect("rows");
-    assert_eq!(rows.len(), 3);
+    assert_eq!(rows.len(), 4);
     for r in rows {
         assert!(r["steps_per_second"].as_f64().expect("rate") > 10.0, "{r}");
     }
@@ -222,6 +237,16 @@ fn bench_actor_reports_rates_and_wire_bytes() {
     assert!((flops / 1e6 - 70.3).abs() < 0.1, "SS network: {flops} FLOPs");
     assert!(rows[2]["forward_ms"].as_f64().expect("forward ms") > 0.0);
     assert_eq!(rows[1]["forward_flops"].as_f64(), Some(0.0), "the random policy runs no network");
+    // The int8 row acts, and is checked against float32 on the game's
+    // observations (the seeded network here: no --policy).
+    assert!(rows[3]["name"].as_str().expect("name").contains("int8"));
+    let checks = doc["int8_checks"].as_array().expect("int8 checks");
+    assert_eq!(checks.len(), 1);
+    let a = &checks[0]["agreement"];
+    assert_eq!(a["samples"].as_u64(), Some(40));
+    let (kl, argmax) = (a["mean_kl"].as_f64().expect("kl"), a["argmax"].as_f64().expect("argmax"));
+    assert!((0.0..1e-3).contains(&kl) && argmax > 0.5 && argmax <= 1.0, "{a}");
+    assert!(checks[0]["policy"].as_str().expect("policy").contains("seeded"));
     for r in &rows[1..] {
         let ceiling = r["ceiling_steps_per_second"].as_f64().expect("ceiling");
         assert!(ceiling > 0.0 && ceiling <= raw * (1.0 + 1e-9), "a ceiling above the raw loop: {r}");
