@@ -768,8 +768,6 @@ mod tests {
         assert!(Acting::new(PolicyKind::Network, &spec, "tpu", 0, false).is_err());
     }
 
-    /// The batch is what `preprocess` makes of the observations' bytes,
-    /// float for float.
     #[test]
     fn int8_acting_stays_int8_across_new_weights() {
         let spec = NetworkSpec::thesis(Representation::Ss, 1).with_frame(36, 40);
@@ -808,6 +806,8 @@ mod tests {
         assert!(random.set_precision(ActPrecision::Int8).is_ok());
     }
 
+    /// The batch is what `preprocess` makes of the observations' bytes,
+    /// float for float.
     #[test]
     fn batches_scale_the_bytes_as_preprocess() {
         for repr in [Representation::Ss, Representation::RgbSs, Representation::SsStack] {

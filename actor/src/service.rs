@@ -76,10 +76,12 @@ pub struct ActorConfig {
     /// and wait at every barrier for a core an engine holds.
     pub torch_threads: Option<u32>,
     /// The acting network's feature-layer weights: `float32` (as trained)
-    /// or `int8` (CPU only: a quarter of the bytes that layer reads per
-    /// forward pass; on 2 AVX2 cores SS acts ~7 % faster, and on a trained
-    /// SS policy's own games its actions stay the float32 policy's within
-    /// issue 20's bounds: `segdoom bench actor --rows ss,ss_int8 --policy`).
+    /// or `int8` (local acting on the CPU only: a quarter of the bytes that
+    /// layer reads per forward pass; on 2 AVX2 cores, 2 envs, SS and RGB+SS
+    /// act ~10 % faster, and on trained policies' own games the actions
+    /// stay the float32 policy's within issue 20's bounds: `segdoom bench
+    /// actor --rows ss,ss_int8 --policy`; README). Evaluation always plays
+    /// float32.
     pub act_precision: ActPrecision,
     /// How long to wait at start for the latest weights, in milliseconds.
     pub weights_query_ms: u64,
@@ -168,6 +170,12 @@ impl Validate for ActorConfig {
         }
         if !(1..=64).contains(&self.envs) {
             return Err(ConfigValue { field: "envs", message: format!("{}: use 1 to 64", self.envs) });
+        }
+        if self.act_precision == ActPrecision::Int8 && self.inference == InferenceMode::Central {
+            return Err(ConfigValue {
+                field: "act_precision",
+                message: "int8 is for local acting; the central service runs the learner's float32 network".into(),
+            });
         }
         if self.act_precision == ActPrecision::Int8 && self.device != "cpu" && self.policy == PolicyKind::Network {
             return Err(ConfigValue {
@@ -903,6 +911,8 @@ mod tests {
         assert!(int8("cpu").validate().is_ok());
         let err = int8("cuda").validate().unwrap_err().to_string();
         assert!(err.contains("act_precision") && err.contains("float32"), "{err}");
+        let central = ActorConfig { inference: InferenceMode::Central, ..int8("cpu") };
+        assert!(central.validate().unwrap_err().to_string().contains("local acting"));
         assert_eq!(ActorConfig::default().act_precision, ActPrecision::Float32, "as trained, unless asked");
     }
 

@@ -34,7 +34,10 @@ def make_game(args):
     game = vzd.DoomGame()
     game.set_doom_scenario_path(args.wad)
     game.set_doom_map(args.map)
-    game.set_screen_resolution(getattr(vzd.ScreenResolution, f"RES_{args.width}X{args.height}"))
+    resolution = f"RES_{args.width}X{args.height}"
+    if not hasattr(vzd.ScreenResolution, resolution):
+        raise SystemExit(f"ViZDoom has no {args.width}x{args.height} resolution (see vizdoom.ScreenResolution)")
+    game.set_screen_resolution(getattr(vzd.ScreenResolution, resolution))
     game.set_screen_format(vzd.ScreenFormat.RGB24)
     game.set_labels_buffer_enabled(True)
     game.set_render_hud(True)

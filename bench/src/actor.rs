@@ -518,12 +518,14 @@ fn int8_check(game: &GameConfig, args: &ActorBenchArgs, repr: Representation) ->
         obs = env.step(action)?.next;
     }
     let n = i64::from(args.check_steps);
-    let x = segdoom_policy::obs::preprocess(&spec, &tch::Tensor::from_slice(&seen).view([n, c, h, w]));
-    // In batches of 64: what acting's batches hold, and bounded memory.
+    let bytes = tch::Tensor::from_slice(&seen).view([n, c, h, w]);
+    // In batches of 8 (int8's largest: see segdoom_policy::net), each made
+    // floats on its own, so memory stays the bytes' size.
     let (mut want, mut got) = (Vec::new(), Vec::new());
-    for part in x.split(64, 0) {
-        want.push(reference.forward(&part));
-        got.push(int8.forward(&part));
+    for part in bytes.split(8, 0) {
+        let x = segdoom_policy::obs::preprocess(&spec, &part);
+        want.push(reference.forward(&x));
+        got.push(int8.forward(&x));
     }
     let cat = |outs: &[segdoom_policy::PolicyOutput]| segdoom_policy::PolicyOutput {
         logits: tch::Tensor::cat(&outs.iter().map(|o| o.logits.shallow_clone()).collect::<Vec<_>>(), 0),

@@ -111,6 +111,9 @@ pub fn evaluate(job: &EvalJob<'_>, session: &zenoh::Session, shutdown: &Shutdown
     actor.id = Some("eval".into());
     actor.rollout_steps = None;
     actor.capture |= job.record.is_some();
+    // Evaluation plays the policy as it was trained, whatever the run acts
+    // with (int8 acting changes a near-tie's most likely action now and then).
+    actor.act_precision = segdoom_policy::ActPrecision::Float32;
     let run = RunId::new(actor.run.clone())?;
     let bus = |what: &'static str| move |e: segdoom_common::Error| Error::Run(format!("{what}: {e}"));
     let _weights = match job.checkpoint {

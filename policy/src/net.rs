@@ -132,6 +132,12 @@ impl Precision {
     }
 }
 
+/// The largest batch the int8 feature layer computes; larger ones run in
+/// float32, where libtorch's matmul is faster than the int8 kernel's one
+/// thread (at 25,088 x 128 on one AVX2 core: batch 4, 0.76 against 0.85 ms;
+/// batch 32, 4.99 against 3.40: `quant::tests::int8_profile`).
+const INT8_MAX_BATCH: i64 = 8;
+
 /// The feature layer's weights when acting ([`Policy::inference_as`]).
 /// Training always uses float32.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -779,8 +785,8 @@ impl Inference {
         let x = x.contiguous().flatten(1, -1);
         let mut x = match &self.feature_int8 {
             // Only built from a valid float32 layer, for its input width.
-            Some(q) => q.forward(&x).unwrap_or_else(|_| x.linear(w, Some(b))),
-            None => x.linear(w, Some(b)),
+            Some(q) if x.size()[0] <= INT8_MAX_BATCH => q.forward(&x).unwrap_or_else(|_| x.linear(w, Some(b))),
+            _ => x.linear(w, Some(b)),
         };
         let _ = x.relu_();
         x
@@ -898,8 +904,14 @@ pub struct Agreement {
 /// acting precision where mean KL <= 1e-3 and argmax agreement >= 99 %.
 pub fn agreement(reference: &PolicyOutput, other: &PolicyOutput) -> Result<Agreement> {
     let (p, q) = (reference.logits.log_softmax(-1, Kind::Double), other.logits.log_softmax(-1, Kind::Double));
-    if p.size() != q.size() {
-        return Err(Error::Spec(format!("outputs of shapes {:?} and {:?}", p.size(), q.size())));
+    if p.size() != q.size() || reference.values.size() != other.values.size() {
+        return Err(Error::Spec(format!(
+            "outputs of shapes {:?} and {:?} (values {:?} and {:?})",
+            p.size(),
+            q.size(),
+            reference.values.size(),
+            other.values.size()
+        )));
     }
     let kl = (p.exp() * (&p - &q)).sum_dim_intlist([-1i64].as_slice(), false, Kind::Double);
     let same = p.argmax(-1, false).eq_tensor(&q.argmax(-1, false)).to_kind(Kind::Double);
@@ -1209,7 +1221,17 @@ mod tests {
             });
             let x = mask_like(&spec, 200);
             let (f32_net, int8_net) = (p.inference().unwrap(), p.inference_as(ActPrecision::Int8).unwrap());
-            let (want, got) = (f32_net.forward(&x), int8_net.forward(&x));
+            // Acting's batches (int8 computes up to INT8_MAX_BATCH at once).
+            let parts: Vec<(PolicyOutput, PolicyOutput)> =
+                x.split(INT8_MAX_BATCH, 0).iter().map(|p| (f32_net.forward(p), int8_net.forward(p))).collect();
+            let cat = |f: fn(&(PolicyOutput, PolicyOutput)) -> &PolicyOutput| PolicyOutput {
+                logits: Tensor::cat(&parts.iter().map(|p| f(p).logits.shallow_clone()).collect::<Vec<_>>(), 0),
+                values: Tensor::cat(&parts.iter().map(|p| f(p).values.shallow_clone()).collect::<Vec<_>>(), 0),
+            };
+            let (want, got) = (cat(|p| &p.0), cat(|p| &p.1));
+            // A larger batch runs the float32 layer.
+            let big = x.narrow(0, 0, INT8_MAX_BATCH + 1);
+            assert!(f32_net.forward(&big).logits.equal(&int8_net.forward(&big).logits), "{repr:?}");
             let entropy = f64::try_from(entropy(&want.logits).mean(Kind::Float)).unwrap();
             assert!(entropy < 2.75, "{repr:?}: the reference is as peaked as a trained one ({entropy:.2} nats)");
             let a = agreement(&want, &got).unwrap();

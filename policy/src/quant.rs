@@ -38,6 +38,9 @@ impl Int8Linear {
             return Err(Error::Weights(format!("an int8 layer needs a 2-D weight, not {:?}", w.size())));
         };
         let (n, k) = (usize::try_from(n).unwrap_or(0), usize::try_from(k).unwrap_or(0));
+        if n == 0 || k == 0 {
+            return Err(Error::Weights(format!("an int8 layer needs inputs and outputs, not {n} x {k}")));
+        }
         let w: Vec<f32> = Vec::try_from(w.to_kind(Kind::Float).contiguous().view(-1))?;
         let bias: Vec<f32> = Vec::try_from(b.to_kind(Kind::Float).contiguous().view(-1))?;
         if bias.len() != n || w.len() != n * k {
@@ -49,7 +52,8 @@ impl Int8Linear {
             let max = row.iter().fold(0f32, |m, v| m.max(v.abs()));
             // An all-zero row keeps scale 0 and quantises to zeros.
             let s = if max > 0.0 && max.is_finite() { max / 127.0 } else { 0.0 };
-            let inv = if s > 0.0 { 1.0 / s } else { 0.0 };
+            // 127 / max, not 1 / s: a tiny max would overflow 1 / s.
+            let inv = if s > 0.0 { 127.0 / max } else { 0.0 };
             // In range by construction: |v| * inv <= 127.
             q.extend(row.iter().map(|v| (v * inv).round().clamp(-127.0, 127.0) as i8));
             scale.push(s);
@@ -79,6 +83,13 @@ impl Int8Linear {
     /// `y = x W^T + b` on slices: `x` `[m, k]`, `y` `[m, n]`.
     fn apply(&self, x: &[f32], y: &mut [f32]) {
         let k = self.k;
+        // The SIMD loads below rely on these lengths.
+        assert!(
+            x.len().is_multiple_of(k) && y.len() == x.len() / k * self.n,
+            "int8 layer: {} inputs, {} outputs",
+            x.len(),
+            y.len()
+        );
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             // Two samples at a time: each int8 row is widened once for both.
@@ -87,11 +98,7 @@ impl Int8Linear {
                     // SAFETY: the CPU has AVX2 and FMA (checked above), and
                     // every slice is `k` long (chunks of `k`, `2k`).
                     let dots = unsafe {
-                        if xs.len() == 2 * k {
-                            avx2::dot2(row, &xs[..k], &xs[k..])
-                        } else {
-                            (avx2::dot2(row, xs, xs).0, 0.0)
-                        }
+                        if xs.len() == 2 * k { avx2::dot2(row, &xs[..k], &xs[k..]) } else { (avx2::dot1(row, xs), 0.0) }
                     };
                     ys[i] = self.scale[i] * dots.0 + self.bias[i];
                     if xs.len() == 2 * k {
@@ -128,7 +135,7 @@ mod avx2 {
     /// The CPU must have AVX2 and FMA; `a` and `b` must be as long as `q`.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn dot2(q: &[i8], a: &[f32], b: &[f32]) -> (f32, f32) {
-        debug_assert!(a.len() == q.len() && b.len() == q.len());
+        assert!(a.len() == q.len() && b.len() == q.len());
         let n = q.len();
         let (qp, ap, bp) = (q.as_ptr(), a.as_ptr(), b.as_ptr());
         let mut acc_a = [_mm256_setzero_ps(); 4];
@@ -147,12 +154,6 @@ mod avx2 {
                 i += 32;
             }
         }
-        let sum = |acc: [__m256; 4]| {
-            let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
-            let s = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
-            let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-            _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)))
-        };
         let (mut da, mut db) = (sum(acc_a), sum(acc_b));
         for j in i..n {
             let w = f32::from(q[j]);
@@ -160,6 +161,44 @@ mod avx2 {
             db += w * b[j];
         }
         (da, db)
+    }
+
+    /// [`dot2`] for one sample.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA; `a` must be as long as `q`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn dot1(q: &[i8], a: &[f32]) -> f32 {
+        assert!(a.len() == q.len());
+        let n = q.len();
+        let (qp, ap) = (q.as_ptr(), a.as_ptr());
+        let mut acc = [_mm256_setzero_ps(); 4];
+        let mut i = 0;
+        // SAFETY (all loads): i + 32 <= n, and the loads are unaligned.
+        unsafe {
+            while i + 32 <= n {
+                for (v, acc) in acc.iter_mut().enumerate() {
+                    let off = i + 8 * v;
+                    let w = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(qp.add(off).cast())));
+                    *acc = _mm256_fmadd_ps(w, _mm256_loadu_ps(ap.add(off)), *acc);
+                }
+                i += 32;
+            }
+        }
+        let mut d = sum(acc);
+        for j in i..n {
+            d += f32::from(q[j]) * a[j];
+        }
+        d
+    }
+
+    /// The sum of the 32 lanes of four accumulators.
+    #[target_feature(enable = "avx2,fma")]
+    fn sum(acc: [__m256; 4]) -> f32 {
+        let s = _mm256_add_ps(_mm256_add_ps(acc[0], acc[1]), _mm256_add_ps(acc[2], acc[3]));
+        let s = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)))
     }
 }
 
@@ -204,6 +243,9 @@ mod tests {
         // The all-zero row gives its bias.
         assert!(f64::try_from((got.select(1, 2) - b.get(2)).abs().max()).unwrap() == 0.0);
         assert!(layer.forward(&Tensor::zeros([2, 999], opts)).is_err(), "wrong width");
+        assert_eq!(layer.forward(&Tensor::zeros([0, 1000], opts)).unwrap().size(), [0, 5], "no samples");
+        assert!(Int8Linear::new(&Tensor::zeros([4, 0], opts), &Tensor::zeros([4], opts)).is_err(), "no inputs");
+        assert!(Int8Linear::new(&Tensor::zeros([4], opts), &Tensor::zeros([4], opts)).is_err(), "1-D");
     }
 
     /// Milliseconds of the thesis feature layer, int8 against float32, warm
