@@ -78,7 +78,7 @@ pub struct ActorConfig {
     /// The acting network's feature-layer weights: `float32` (as trained)
     /// or `int8` (local acting on the CPU only: a quarter of the bytes that
     /// layer reads per forward pass; on 2 AVX2 cores, 2 envs, SS and RGB+SS
-    /// act ~10 % faster, and on trained policies' own games the actions
+    /// act 5-12 % faster, and on trained policies' own games the actions
     /// stay the float32 policy's within issue 20's bounds: `segdoom bench
     /// actor --rows ss,ss_int8 --policy`; README). Evaluation always plays
     /// float32.
