@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::game::{DoomGame, GameConfig};
 use crate::gym::{GymConfig, GymEnv, GymObs, ObsKind};
-use crate::obs::{FrameStack, assemble, channels, wire_frames};
+use crate::obs::{FrameStack, assemble, capture_frames, channels, wire_frames};
 use crate::reward::{RewardConfig, RewardShaper, Vars};
 use crate::segment::{SegmentClient, SsSource};
 use crate::{Error, Result, mask};
@@ -132,7 +132,7 @@ pub struct EnvObs {
     pub vector: Vec<f32>,
     /// The frames a rollout step carries (the newest only, for SS(k)).
     pub frames: Vec<EncodedFrame>,
-    /// With capture on: the RGB frame (lz4-planar) and the ground-truth mask, for
+    /// With capture on: the RGB frame (png) and the ground-truth mask, for
     /// episode logs; empty otherwise.
     pub capture: Vec<EncodedFrame>,
     /// With capture on: the game variables this frame shows.
@@ -463,7 +463,7 @@ fn build_obs(
     let (shape, classes) = (MaskShape::new(config.game.height, config.game.width), mask::CLASS_NAMES.len() as u32);
     let frames = wire_frames(repr, rgb, policy_mask, shape, classes)?;
     let (capture, capture_vars) = if config.capture {
-        (wire_frames(Representation::RgbSs, rgb, truth_mask, shape, classes)?, Some(wire_vars(&vars, false)))
+        (capture_frames(rgb, truth_mask, shape, classes)?, Some(wire_vars(&vars, false)))
     } else {
         (Vec::new(), None)
     };

@@ -135,6 +135,17 @@ pub fn wire_frames(
     Ok(frames)
 }
 
+/// The frames a capture carries for episode logs: RGB as `png` (8-bit
+/// indexed: Doom frames have at most 256 colours; about half the time of
+/// lz4-planar to make and a third of its bytes on Map 1, and the recorder
+/// hands it to viewers as it is) and the ground-truth mask as segv1.
+pub fn capture_frames(rgb: &[u8], mask: &[u8], shape: MaskShape, num_classes: u32) -> Result<Vec<EncodedFrame>> {
+    Ok(vec![
+        encode_image(ImageCodec::Png, rgb, shape.height, shape.width, 3)?,
+        encode_mask(MaskCodec::DEFAULT, mask, shape, num_classes)?,
+    ])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -200,5 +211,25 @@ mod tests {
         assert!(assemble(Representation::RgbSs, &[0; 12], &stack, &mut [0; 16]).is_ok());
         let empty = FrameStack::new(1);
         assert!(assemble(Representation::Ss, &[], &empty, &mut [0; 4]).is_err(), "no stale mask bytes");
+    }
+
+    /// Captures carry RGB as png and the truth mask as segv1; both give the
+    /// frame back exactly.
+    #[test]
+    fn capture_frames_are_a_png_and_a_segv1_mask() {
+        let shape = MaskShape::new(6, 8);
+        let rgb: Vec<u8> = (0..6 * 8 * 3).map(|i| (i / 7 * 31 % 256) as u8).collect();
+        let mask: Vec<u8> = (0..6 * 8).map(|i| (i / 12) as u8).collect();
+        let frames = capture_frames(&rgb, &mask, shape, 13).unwrap();
+        let kinds: Vec<_> = frames.iter().map(|f| segdoom_codec::FrameKind::of(f).unwrap()).collect();
+        assert_eq!(
+            kinds,
+            [segdoom_codec::FrameKind::Image(ImageCodec::Png), segdoom_codec::FrameKind::Mask(MaskCodec::DEFAULT)]
+        );
+        let (mut got_rgb, mut got_mask) = (vec![0; rgb.len()], vec![0; mask.len()]);
+        segdoom_codec::decode_frame(&frames[0], &mut got_rgb).unwrap();
+        segdoom_codec::decode_frame(&frames[1], &mut got_mask).unwrap();
+        assert_eq!((got_rgb, got_mask), (rgb.clone(), mask.clone()));
+        assert!(capture_frames(&rgb[1..], &mask, shape, 13).is_err(), "a frame of the wrong size");
     }
 }

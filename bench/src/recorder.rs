@@ -13,6 +13,7 @@ use prost::Message;
 use segdoom_actor::acting::PolicyKind;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
 use segdoom_actor::service::ActorConfig;
+use segdoom_codec::{ImageCodec, encode_image};
 use segdoom_common::bus::BusArgs;
 use segdoom_common::shutdown::Shutdown;
 use segdoom_eplog::write::{Images, LogWriter, WriterOptions, decode_frame, default_image_workers};
@@ -62,6 +63,10 @@ struct SizeRow {
 #[derive(Debug, Serialize)]
 struct ThroughputRow {
     images: &'static str,
+    /// The codec of the captures' RGB frames: `png` (what actors send) or
+    /// `lz4-planar` (what they sent before; the recorder decodes those and
+    /// makes the viewer PNG itself).
+    capture_rgb: &'static str,
     /// Threads making the viewer images (0: inline on the writer's thread).
     image_workers: usize,
     /// The writer alone on captured frames in memory (no bus).
@@ -120,6 +125,20 @@ fn capture(args: &RecorderBenchArgs) -> anyhow::Result<(Vec<Vec<u8>>, f64)> {
         bail!("captured {} of {} steps", frames.len(), report.steps);
     }
     Ok((frames, report.steps_per_second()))
+}
+
+/// `frames` with their RGB re-encoded as `codec` (the same pixels).
+fn with_rgb_codec(frames: &[Vec<u8>], codec: ImageCodec) -> anyhow::Result<Vec<Vec<u8>>> {
+    frames
+        .iter()
+        .map(|b| {
+            let mut f = CaptureFrame::decode(b.as_slice())?;
+            if let Some(rgb) = &f.rgb {
+                f.rgb = Some(encode_image(codec, &decode_frame(rgb)?, rgb.height, rgb.width, 3)?);
+            }
+            Ok(f.encode_to_vec())
+        })
+        .collect()
 }
 
 /// The file size of `frames` written as a log.
@@ -303,6 +322,9 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     let ss = mcap_bytes(&frames, Images::None, true, dir.path())?;
     let rgb_ss = mcap_bytes(&frames, Images::None, false, dir.path())?;
     let viewer = mcap_bytes(&frames, Images::All, false, dir.path())?;
+    // The same frames as actors captured them before they sent PNG.
+    let lz4_frames = with_rgb_codec(&frames, ImageCodec::Lz4Planar)?;
+    let rgb_ss_lz4 = mcap_bytes(&lz4_frames, Images::None, false, dir.path())?;
     let sizes = vec![
         SizeRow {
             content: "SS capture (no viewer images)",
@@ -317,6 +339,12 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
             ratio: rgb_ss as f64 / npz_rgb_ss as f64,
         },
         SizeRow {
+            content: "RGB+SS capture, RGB lz4-planar (before)",
+            segdoom_bytes_per_step: rgb_ss_lz4 as f64 / n,
+            npz_bytes_per_step: npz_rgb_ss as f64 / n,
+            ratio: rgb_ss_lz4 as f64 / npz_rgb_ss as f64,
+        },
+        SizeRow {
             content: "RGB+SS capture + Foxglove images",
             segdoom_bytes_per_step: viewer as f64 / n,
             npz_bytes_per_step: npz_rgb_ss as f64 / n,
@@ -327,9 +355,13 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     let demand = actor_rate * f64::from(args.actors);
     let pool = args.image_workers.unwrap_or_else(default_image_workers);
     let mut rows = Vec::new();
-    for (name, images, every) in
-        [("all", Images::All, 1), ("all/4", Images::All, 4), ("ss", Images::Ss, 1), ("none", Images::None, 1)]
-    {
+    for (name, images, every, capture_rgb, frames) in [
+        ("all", Images::All, 1, "png", &frames),
+        ("all", Images::All, 1, "lz4-planar", &lz4_frames),
+        ("all/4", Images::All, 4, "png", &frames),
+        ("ss", Images::Ss, 1, "png", &frames),
+        ("none", Images::None, 1, "png", &frames),
+    ] {
         // Without images there is nothing for workers to do: one row.
         let workers: &[usize] = if images == Images::None || pool == 0 { &[0] } else { &[0, pool] };
         // The best rate of the passes, and the least CPU (a pass that was
@@ -337,7 +369,7 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
         let mut best: Vec<Option<WriterRun>> = workers.iter().map(|_| None).collect();
         for _ in 0..args.passes.max(1) {
             for (b, &image_workers) in best.iter_mut().zip(workers) {
-                let r = writer_rate(&frames, (images, every), image_workers, dir.path())?;
+                let r = writer_rate(frames, (images, every), image_workers, dir.path())?;
                 let min = |a: Option<f64>, b: Option<f64>| match (a, b) {
                     (Some(a), Some(b)) => Some(a.min(b)),
                     (a, b) => a.or(b),
@@ -356,9 +388,10 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
             let run = run.context("no pass")?;
             let alone = run.rate;
             tracing::info!(actors = args.actors, images = name, image_workers, "recorder throughput");
-            let (mps, mbps, dropped) = throughput(&frames, args.actors, (images, every), image_workers, dir.path())?;
+            let (mps, mbps, dropped) = throughput(frames, args.actors, (images, every), image_workers, dir.path())?;
             rows.push(ThroughputRow {
                 images: name,
+                capture_rgb,
                 image_workers,
                 writer_messages_per_second: alone,
                 writer_thread_cpu_ms: run.thread_cpu_ms,
@@ -395,8 +428,9 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
     let bus = format!("bus, {} publishers msg/s", args.actors);
     println!(
-        "{:<8} {:>14} {:>18} {:>12} {:>10} {:>10} {:>10} {:>24} {:>10} {:>9}",
+        "{:<8} {:>11} {:>14} {:>18} {:>12} {:>10} {:>10} {:>10} {:>24} {:>10} {:>9}",
         "images",
+        "capture rgb",
         "image workers",
         "writer alone msg/s",
         "writer ms/msg",
@@ -411,8 +445,9 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
     for r in &rows {
         let workers = if r.image_workers == 0 { "0 (inline)".to_string() } else { r.image_workers.to_string() };
         println!(
-            "{:<8} {:>14} {:>18.0} {:>12} {:>10} {:>10.0} {:>10} {:>24.0} {:>10.1} {:>9}",
+            "{:<8} {:>11} {:>14} {:>18.0} {:>12} {:>10} {:>10.0} {:>10} {:>24.0} {:>10.1} {:>9}",
             r.images,
+            r.capture_rgb,
             workers,
             r.writer_messages_per_second,
             ms(r.writer_thread_cpu_ms),
@@ -424,7 +459,9 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
             r.dropped
         );
     }
-    println!("(all/4: viewer images for every 4th step; image workers 0: made on the writer's thread, as before;");
+    println!("(all/4: viewer images for every 4th step; image workers 0: made on the writer's thread;");
+    println!(" capture rgb: png is what actors send, passed to the viewer channel as it is; lz4-planar, what they");
+    println!(" sent before, is decoded and made PNG by the recorder;");
     println!(" writer ms/msg: CPU of the writer's own thread, cpu ms/msg: of all its threads (zstd's too);");
     println!(" keeps up: the writer alone against the demand; on the bus the publishers share the recorder's");
     println!(" {cores} cores, and dropped counts what did not fit its queue)");

@@ -23,6 +23,7 @@ impl FrameKind {
             Self::Mask(MaskCodec::Segv1) => Codec::Segv1,
             Self::Image(ImageCodec::Lz4) => Codec::Lz4,
             Self::Image(ImageCodec::Lz4Planar) => Codec::Lz4Planar,
+            Self::Image(ImageCodec::Png) => Codec::Png,
         }
     }
 
@@ -39,6 +40,7 @@ impl FrameKind {
             (Codec::Raw, false) => Self::Image(ImageCodec::Raw),
             (Codec::Lz4, false) => Self::Image(ImageCodec::Lz4),
             (Codec::Lz4Planar, false) => Self::Image(ImageCodec::Lz4Planar),
+            (Codec::Png, false) => Self::Image(ImageCodec::Png),
             (c, m) => {
                 return Err(CodecError::UnsupportedCodec(format!(
                     "{} for a {} frame",

@@ -1,6 +1,8 @@
 //! RGB frame codecs: `raw` (H x W x 3 bytes), `lz4` (an LZ4 block of the
-//! raw bytes, no size prefix: the size follows from the declared shape) and
-//! `lz4-planar` (an LZ4 block of the channel planes, C x H x W).
+//! raw bytes, no size prefix: the size follows from the declared shape),
+//! `lz4-planar` (an LZ4 block of the channel planes, C x H x W) and `png` (a
+//! PNG file, 8-bit indexed when the frame has at most 256 colours, as Doom's
+//! are: what captures carry, so viewers show them as they are).
 //!
 //! LZ4 is the fast general-purpose choice: RGB frames of Doom barely compress
 //! with anything cheap (the thesis' "RGB (RLE)" was 150 % of raw), so the codec
@@ -21,11 +23,14 @@ pub enum ImageCodec {
     /// LZ4 block of the channel planes: all of channel 0 (row-major), then
     /// channel 1, ...
     Lz4Planar,
+    /// A PNG file: an 8-bit palette of the frame's own colours when it has
+    /// at most 256 (every Doom frame), else 8-bit channels.
+    Png,
 }
 
 impl ImageCodec {
     /// All image codecs.
-    pub const ALL: [ImageCodec; 3] = [Self::Raw, Self::Lz4, Self::Lz4Planar];
+    pub const ALL: [ImageCodec; 4] = [Self::Raw, Self::Lz4, Self::Lz4Planar, Self::Png];
 
     /// Short name, as used in configs and tables.
     pub const fn name(self) -> &'static str {
@@ -33,6 +38,7 @@ impl ImageCodec {
             Self::Raw => "raw",
             Self::Lz4 => "lz4",
             Self::Lz4Planar => "lz4-planar",
+            Self::Png => "png",
         }
     }
 
@@ -58,6 +64,7 @@ impl ImageCodec {
                 to_planes(pixels, channels as usize, &mut planes);
                 lz4_append(&planes, out)?;
             }
+            Self::Png => crate::image_png::encode(pixels, height, width, channels, out)?,
         }
         Ok(())
     }
@@ -91,6 +98,7 @@ impl ImageCodec {
                 lz4_exact(self, data, (height, width, channels), &mut planes)?;
                 from_planes(&planes, channels as usize, out);
             }
+            Self::Png => crate::image_png::decode(data, height, width, channels, out)?,
         }
         Ok(())
     }

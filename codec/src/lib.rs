@@ -11,15 +11,17 @@
 //! | [`MaskCodec::Rle4`] | thesis RLE-EX: values packed 4 bits | 1.11 % |
 //! | [`MaskCodec::Segv1`] | ours: runs that differ from the row above | see `segdoom codec bench` |
 //!
-//! RGB frames go [`ImageCodec::Raw`], [`ImageCodec::Lz4`] or
-//! [`ImageCodec::Lz4Planar`] (channel planes, what rollouts carry).
+//! RGB frames go [`ImageCodec::Raw`], [`ImageCodec::Lz4`],
+//! [`ImageCodec::Lz4Planar`] (channel planes, what rollouts carry) or
+//! [`ImageCodec::Png`] (what captures carry: viewers show it as it is).
 //!
 //! Every decoder validates its input against the declared shape and class
 //! count and returns a [`CodecError`]; none panics on bad bytes, and none
 //! allocates more than the frame: they write into a caller-provided buffer
 //! of exactly the frame's size (reading `lz4-planar` interleaved, or the
-//! interleaved codecs as planes, takes one more buffer of that size), so a
-//! hostile header cannot make us allocate more than that.
+//! interleaved codecs as planes, takes one more buffer of that size; `png`
+//! also holds its row and inflate buffers, limited to a few times the
+//! frame), so a hostile header cannot make us allocate more than that.
 //!
 //! # Layout
 //! - [`rle`]: the thesis layouts (`rle`, `rle4`) and the run extraction that
@@ -35,6 +37,7 @@
 pub mod check;
 pub mod frame;
 pub mod image;
+mod image_png;
 pub mod rle;
 pub mod segv1;
 mod varint;
@@ -146,6 +149,9 @@ pub enum CodecError {
     /// LZ4 reported corrupt data.
     #[error("lz4: {0}")]
     Lz4(String),
+    /// A PNG that is corrupt or not the declared frame.
+    #[error("png: {0}")]
+    Png(String),
 }
 
 /// Result alias for this crate.

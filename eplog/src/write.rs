@@ -2,8 +2,10 @@
 //!
 //! - one channel per key expression, topic = key, `protobuf` message encoding,
 //!   schema = the `segdoom.v1` `FileDescriptorSet` under the message's full name;
-//! - beside each capture channel, `<key>/rgb` (`foxglove.RawImage`, rgb8) and
-//!   `<key>/ss` (`foxglove.CompressedImage`, a palette PNG of the mask);
+//! - beside each capture channel, `<key>/rgb` and `<key>/ss`, both
+//!   `foxglove.CompressedImage` PNGs: the frame (the capture's own PNG
+//!   bytes, which actors make; other codecs are decoded and made PNG here)
+//!   and the mask as a palette PNG;
 //! - zstd chunks, each closed and flushed to the file once it holds
 //!   `chunk_bytes` (or when [`LogWriter::flush`] is called), so a `kill -9`
 //!   loses at most the open chunk;
@@ -28,7 +30,8 @@ use std::sync::mpsc::{Receiver, SyncSender, TryRecvError};
 use std::sync::{Arc, Mutex, PoisonError};
 
 use prost::Message;
-use segdoom_proto::foxglove::{CompressedImage, RawImage};
+use segdoom_codec::{FrameKind, ImageCodec};
+use segdoom_proto::foxglove::CompressedImage;
 use segdoom_proto::google::protobuf::Timestamp;
 use segdoom_proto::v1::{CaptureFrame, EncodedFrame, PolicyWeights};
 
@@ -687,18 +690,15 @@ fn viewer_images(key: &str, frame: &CaptureFrame, log_time: u64, images: Images)
     let frame_id = format!("env{}", frame.env_index);
     if images == Images::All
         && let Some(rgb) = &frame.rgb
-        && let Ok(bytes) = decode_frame(rgb)
+        && let Some(png) = rgb_png(rgb)
     {
-        let msg = RawImage {
+        let msg = CompressedImage {
             timestamp: Some(timestamp(log_time)),
             frame_id: frame_id.clone(),
-            width: rgb.width,
-            height: rgb.height,
-            encoding: "rgb8".into(),
-            step: rgb.width * 3,
-            data: bytes.into(),
+            data: png,
+            format: "png".into(),
         };
-        out.push((rgb_topic, "foxglove.RawImage", msg.encode_to_vec()));
+        out.push((rgb_topic, "foxglove.CompressedImage", msg.encode_to_vec()));
     }
     if let Some(ss) = &frame.ss
         && let Ok(mask) = decode_frame(ss)
@@ -709,6 +709,36 @@ fn viewer_images(key: &str, frame: &CaptureFrame, log_time: u64, images: Images)
         out.push((ss_topic, "foxglove.CompressedImage", msg.encode_to_vec()));
     }
     out
+}
+
+/// A capture's RGB frame as PNG bytes for its viewer channel: a `png` frame
+/// as it is, when its header is a PNG of the frame's size (not decoded: the
+/// capture frame beside it is what the log keeps, and writing its bytes
+/// unchanged is what lets the recorder keep up with many actors, see
+/// `segdoom bench recorder`); any other codec decoded and made PNG.
+fn rgb_png(rgb: &EncodedFrame) -> Option<segdoom_proto::Bytes> {
+    if rgb.channels != 3 {
+        return None;
+    }
+    if FrameKind::of(rgb).ok()? == FrameKind::Image(ImageCodec::Png) {
+        return png_header_fits(&rgb.data, rgb.width, rgb.height).then(|| rgb.data.clone());
+    }
+    let pixels = decode_frame(rgb).ok()?;
+    let mut png = Vec::new();
+    ImageCodec::Png.encode(&pixels, rgb.height, rgb.width, 3, &mut png).ok()?;
+    Some(png.into())
+}
+
+/// Whether `data` starts as a PNG of `width x height` does: the signature,
+/// then the IHDR chunk with those sizes.
+fn png_header_fits(data: &[u8], width: u32, height: u32) -> bool {
+    const SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
+    let be = |b: &[u8]| b.try_into().ok().map(u32::from_be_bytes);
+    data.len() > 33
+        && data.starts_with(SIGNATURE)
+        && &data[12..16] == b"IHDR"
+        && be(&data[16..20]) == Some(width)
+        && be(&data[20..24]) == Some(height)
 }
 
 /// Writes every `every`-th capture frame of `logs` that has RGB and a mask
@@ -758,7 +788,7 @@ pub fn dataset(logs: &[crate::read::LogFile], sources: &[PathBuf], every: u64, o
 
 #[cfg(test)]
 mod tests {
-    use segdoom_codec::{ImageCodec, MaskCodec, MaskShape, encode_image, encode_mask};
+    use segdoom_codec::{MaskCodec, MaskShape, encode_image, encode_mask};
 
     use super::*;
     use crate::read::LogFile;
@@ -773,6 +803,27 @@ mod tests {
             ..CaptureFrame::default()
         }
         .encode_to_vec()
+    }
+
+    /// The viewer image of a `png` capture is its bytes unchanged; other
+    /// codecs are made PNG of the same pixels; a `png` frame whose header is
+    /// not a PNG of its size gets no viewer image (its capture is kept).
+    #[test]
+    fn png_captures_are_their_own_viewer_image() {
+        let pixels: Vec<u8> = (0..4 * 6 * 3).map(|i| (i % 5 * 40) as u8).collect();
+        let png = encode_image(ImageCodec::Png, &pixels, 4, 6, 3).unwrap();
+        assert_eq!(rgb_png(&png).as_deref(), Some(&png.data[..]));
+        let lz4 = encode_image(ImageCodec::Lz4Planar, &pixels, 4, 6, 3).unwrap();
+        let made = rgb_png(&lz4).unwrap();
+        let mut back = vec![0; pixels.len()];
+        ImageCodec::Png.decode(&made, 4, 6, 3, &mut back).unwrap();
+        assert_eq!(back, pixels);
+        let wrong_size = EncodedFrame { height: 5, ..png.clone() };
+        assert!(rgb_png(&wrong_size).is_none());
+        let not_png = EncodedFrame { data: vec![0; 64].into(), ..png.clone() };
+        assert!(rgb_png(&not_png).is_none());
+        let cut = EncodedFrame { data: png.data.slice(..20), ..png.clone() };
+        assert!(rgb_png(&cut).is_none());
     }
 
     #[test]
@@ -793,8 +844,7 @@ mod tests {
         assert_eq!(stats.files.len(), 2);
         let first = LogFile::open(&stats.files[0]).unwrap();
         assert_eq!(first.of_type("segdoom.v1.CaptureFrame").count(), 8);
-        assert_eq!(first.of_type("foxglove.RawImage").count(), 2, "steps 0 and 4");
-        assert_eq!(first.of_type("foxglove.CompressedImage").count(), 2);
+        assert_eq!(first.of_type("foxglove.CompressedImage").count(), 4, "rgb and ss of steps 0 and 4");
         assert_eq!(first.metadata.get("episodes_finished").map(String::as_str), Some("1"));
     }
 

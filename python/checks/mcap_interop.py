@@ -5,10 +5,12 @@ FileDescriptorSet stored in the file's schema records (not segdoom's code).
 usage: mcap_interop.py FILE.mcap
 Prints one JSON object: message counts per schema name, the (topic, episode,
 step, action) of every CaptureFrame, the frags of every EpisodeSummary, and
-the width/height of the image channels.
+the width/height of the image channels (for PNGs, as their IHDR chunk gives
+them, with the PNG colour type: 3 is indexed, 2 RGB).
 """
 
 import json
+import struct
 import sys
 from collections import Counter
 
@@ -46,7 +48,9 @@ def main():
             elif schema.name == "foxglove.RawImage":
                 images[channel.topic] = [msg.width, msg.height, msg.encoding, len(msg.data)]
             elif schema.name == "foxglove.CompressedImage":
-                images[channel.topic] = [msg.format, len(msg.data)]
+                width, height, depth, colour = struct.unpack(">IIBB", msg.data[16:26])
+                assert msg.data[:8] == b"\x89PNG\r\n\x1a\n" and msg.data[12:16] == b"IHDR"
+                images[channel.topic] = [msg.format, len(msg.data), width, height, depth, colour]
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     print(json.dumps({"counts": counts, "captures": captures, "summaries": summaries, "images": images,
                       "metadata": metadata}))

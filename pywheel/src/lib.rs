@@ -464,7 +464,8 @@ impl PyEncodedFrame {
             [h, w, c] => {
                 let name = codec.unwrap_or("lz4");
                 let codec = ImageCodec::from_name(name).ok_or_else(|| {
-                    PyValueError::new_err(format!("unknown image codec {name:?}: use one of raw, lz4, lz4-planar"))
+                    let known: Vec<&str> = ImageCodec::ALL.iter().map(|c| c.name()).collect();
+                    PyValueError::new_err(format!("unknown image codec {name:?}: use one of {}", known.join(", ")))
                 })?;
                 segdoom_codec::encode_image(codec, input.bytes(), dims(h)?, dims(w)?, dims(c)?)
             }

@@ -1,6 +1,7 @@
 """segdoom.logs on a real recording: Python decodes equal the Rust decodes
-the recorder wrote beside each capture (the viewer channels: the RGB as a
-raw rgb8 image, the mask as a palette PNG whose indices are the class ids),
+the recorder wrote beside each capture (the viewer channels: the RGB as the
+actor's own PNG, decoded here by Pillow, the mask as a palette PNG whose
+indices are the class ids),
 the messages equal what the `mcap` package reads, and a truncated file reads
 up to its last complete chunk."""
 
@@ -69,8 +70,10 @@ def test_python_decode_equals_rust_decode_on_recorded_frames(recording):
                 assert c.encode(ours, "segv1", cap.ss.num_classes) == cap.ss.data
                 compared_ss += 1
             else:
-                rust = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width, 3)
-                np.testing.assert_array_equal(c.decode_frame(cap.rgb), rust)
+                assert img.format == "png" and cap.rgb.codec == "png"
+                assert img.data == cap.rgb.data, "the capture's own PNG"
+                viewer = np.array(Image.open(io.BytesIO(img.data)).convert("RGB"))
+                np.testing.assert_array_equal(c.decode_frame(cap.rgb), viewer)
                 compared_rgb += 1
     assert compared_ss > 0 and compared_rgb > 0, (compared_ss, compared_rgb)
 

@@ -87,10 +87,22 @@ fn record_then_bench_on_real_map1_frames() {
     assert!(rgb_rle["bytes_per_frame"].as_f64().expect("number") > 10.0 * bytes("numpy rle"), "{rgb_rle}");
     assert!((pct("raw") - 100.0 / 3.0).abs() < 1e-9);
     // Every RGB codec is also read as channel planes, from the same bytes.
-    for c in ["raw", "lz4", "lz4-planar"] {
+    let rgb_bytes = |c: &str| {
         let rgb = rows.iter().find(|r| r["kind"] == "rgb" && r["codec"] == c).unwrap_or_else(|| panic!("rgb {c}"));
         assert_eq!(find(&format!("{c} (planes)"))["bytes_per_frame"], rgb["bytes_per_frame"], "{c}");
+        rgb["bytes_per_frame"].as_f64().expect("number")
+    };
+    for c in ["raw", "lz4", "lz4-planar", "png"] {
+        rgb_bytes(c);
     }
+    // Real Doom frames have at most 256 colours: an indexed PNG is lossless
+    // (the bench checks every decode) and well under half of lz4-planar.
+    assert!(
+        rgb_bytes("png") < 0.5 * rgb_bytes("lz4-planar"),
+        "png {} lz4-planar {}",
+        rgb_bytes("png"),
+        rgb_bytes("lz4-planar")
+    );
     for anchor in ["rle", "zstd", "lz4-block"] {
         assert!(rows.iter().any(|r| r["codec"] == anchor && r["source"] == "sb3-extra-buffers"), "{anchor} anchor");
     }

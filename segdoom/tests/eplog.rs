@@ -89,12 +89,18 @@ fn a_recorded_deathmatch_reads_back_everywhere() {
     // Other tools read it, with the schemas stored in the file.
     let py = python_reads(&file);
     assert_eq!(py["counts"]["segdoom.v1.CaptureFrame"], 2 * STEPS, "{}", py["counts"]);
-    assert_eq!(py["counts"]["foxglove.RawImage"], 2 * STEPS);
-    assert_eq!(py["counts"]["foxglove.CompressedImage"], 2 * STEPS);
+    assert_eq!(py["counts"]["foxglove.CompressedImage"], 2 * 2 * STEPS, "rgb and ss per capture");
     assert!(py["counts"]["segdoom.v1.EpisodeSummary"].as_u64().unwrap() >= 4, "{}", py["counts"]);
     let rgb = &py["images"]["segdoom/eplog/capture/cap/rgb"];
-    assert_eq!((rgb[0].as_u64(), rgb[1].as_u64(), rgb[2].as_str()), (Some(256), Some(144), Some("rgb8")), "{rgb}");
-    assert_eq!(py["images"]["segdoom/eplog/capture/cap/ss"][0], "png");
+    // The frame as the actor made it: an 8-bit indexed PNG (colour type 3).
+    assert_eq!(rgb[0], "png", "{rgb}");
+    assert_eq!(
+        (rgb[2].as_u64(), rgb[3].as_u64(), rgb[4].as_u64(), rgb[5].as_u64()),
+        (Some(256), Some(144), Some(8), Some(3)),
+        "{rgb}"
+    );
+    let ss = &py["images"]["segdoom/eplog/capture/cap/ss"];
+    assert_eq!((ss[0].as_str(), ss[5].as_u64()), (Some("png"), Some(3)), "{ss}");
     let meta = &py["metadata"]["segdoom"];
     assert_eq!(meta["run"], "eplog");
     assert!(meta["map"].as_str().unwrap().ends_with("bots_deathmatch_map1.wad"), "{meta}");
