@@ -64,8 +64,9 @@ struct SizeRow {
 struct ThroughputRow {
     images: &'static str,
     /// The codec of the captures' RGB frames: `png` (what actors send) or
-    /// `lz4-planar` (what they sent before; the recorder decodes those and
-    /// makes the viewer PNG itself).
+    /// `lz4-planar` (what they sent before; today's recorder decodes those
+    /// and makes the viewer PNG itself, which is cheaper than the RawImage
+    /// it wrote before but still the bulk of its work).
     capture_rgb: &'static str,
     /// Threads making the viewer images (0: inline on the writer's thread).
     image_workers: usize,
@@ -339,7 +340,7 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
             ratio: rgb_ss as f64 / npz_rgb_ss as f64,
         },
         SizeRow {
-            content: "RGB+SS capture, RGB lz4-planar (before)",
+            content: "RGB+SS capture, RGB lz4-planar",
             segdoom_bytes_per_step: rgb_ss_lz4 as f64 / n,
             npz_bytes_per_step: npz_rgb_ss as f64 / n,
             ratio: rgb_ss_lz4 as f64 / npz_rgb_ss as f64,
@@ -416,10 +417,10 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
         args.envs
     );
     println!();
-    println!("{:<36} {:>14} {:>16} {:>8}", "bytes per agent step", "segdoom MCAP", "thesis .npz", "ratio");
+    println!("{:<40} {:>14} {:>16} {:>8}", "bytes per agent step", "segdoom MCAP", "thesis .npz", "ratio");
     for r in &sizes {
         println!(
-            "{:<36} {:>14.0} {:>16.0} {:>7.2}x",
+            "{:<40} {:>14.0} {:>16.0} {:>7.2}x",
             r.content, r.segdoom_bytes_per_step, r.npz_bytes_per_step, r.ratio
         );
     }
@@ -460,8 +461,8 @@ pub fn recorder(args: RecorderBenchArgs) -> anyhow::Result<()> {
         );
     }
     println!("(all/4: viewer images for every 4th step; image workers 0: made on the writer's thread;");
-    println!(" capture rgb: png is what actors send, passed to the viewer channel as it is; lz4-planar, what they");
-    println!(" sent before, is decoded and made PNG by the recorder;");
+    println!(" capture rgb: png is what actors send, passed to the viewer channel as it is; lz4-planar (what they");
+    println!(" sent before) is decoded and made PNG by the recorder;");
     println!(" writer ms/msg: CPU of the writer's own thread, cpu ms/msg: of all its threads (zstd's too);");
     println!(" keeps up: the writer alone against the demand; on the bus the publishers share the recorder's");
     println!(" {cores} cores, and dropped counts what did not fit its queue)");

@@ -132,6 +132,13 @@ impl ImageCodec {
     }
 }
 
+/// Whether `data` is a whole 8-bit RGB or indexed PNG of `width x height`
+/// by its structure and chunk checksums, without decoding it (~1 us against
+/// ~80 for a decode): for passing a `png` frame to a viewer as it is.
+pub fn png_is_whole(data: &[u8], width: u32, height: u32) -> bool {
+    crate::image_png::whole_rgb_png(data, width, height)
+}
+
 /// Appends the LZ4 block of `bytes`.
 fn lz4_append(bytes: &[u8], out: &mut Vec<u8>) -> Result<()> {
     let start = out.len();

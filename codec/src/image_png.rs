@@ -6,9 +6,9 @@
 //! (Map 1 frames at 256x144 hold 75 colours at the median and 149 at most,
 //! counted over 300 frames of random play), so a frame is written as an
 //! 8-bit indexed PNG of its own colours: a third of the RGB bytes before
-//! deflate even starts. On those frames it is ~2x faster to make than
-//! `lz4-planar` and ~3x smaller (`segdoom bench codec` gives the figures),
-//! and lossless. A frame with more than 256 colours (another renderer, or
+//! deflate even starts. On 300 Map 1 frames it is 9.7 % of the raw bytes
+//! against `lz4-planar`'s 22.4 %, made 1.56x faster and read about as fast
+//! interleaved (`segdoom bench codec` gives the figures), and lossless. A frame with more than 256 colours (another renderer, or
 //! not Doom) goes into an RGB PNG, also lossless, only larger and slower.
 
 use std::io::Cursor;
@@ -109,6 +109,9 @@ pub(crate) fn decode(data: &[u8], height: u32, width: u32, channels: u32, out: &
     let mut input = Cursor::new(data);
     let mut dec = png::Decoder::new_with_limits(&mut input, limits);
     dec.set_transformations(png::Transformations::EXPAND);
+    // Text and colour profiles are nothing a frame needs: skipped, not kept.
+    dec.set_ignore_text_chunk(true);
+    dec.set_ignore_iccp_chunk(true);
     let mut reader = dec.read_info().map_err(png_err)?;
     let (w, h) = (reader.info().width, reader.info().height);
     if (w, h) != (width, height) {
@@ -132,6 +135,54 @@ pub(crate) fn decode(data: &[u8], height: u32, width: u32, channels: u32, out: &
         return Err(CodecError::TrailingBytes { codec: "png", extra });
     }
     Ok(())
+}
+
+/// Whether `data` is a whole 8-bit RGB or indexed PNG of `width x height`,
+/// without inflating it: the signature, an IHDR of that size, every chunk's
+/// length and checksum, a palette before the pixels of an indexed one, no
+/// transparency (which [`decode`] refuses for RGB), and an IEND with nothing
+/// after it. About a
+/// microsecond for a Map 1 frame, where decoding takes ~80: what lets the
+/// recorder pass a capture's PNG to viewers as it is and still refuse a
+/// damaged or cut one. (A file an encoder deflated wrongly and checksummed
+/// anyway would pass; decoding it is then the reader's check.)
+pub(crate) fn whole_rgb_png(data: &[u8], width: u32, height: u32) -> bool {
+    const SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
+    let be = |b: &[u8]| b.try_into().ok().map(u32::from_be_bytes);
+    let Some(mut rest) = data.strip_prefix(SIGNATURE) else { return false };
+    let (mut first, mut indexed, mut palette) = (true, false, false);
+    while rest.len() >= 12 {
+        let Some(len) = be(&rest[..4]).and_then(|l| usize::try_from(l).ok()) else { return false };
+        if rest.len() - 12 < len {
+            return false;
+        }
+        let (kind, body) = (&rest[4..8], &rest[8..8 + len]);
+        if be(&rest[8 + len..12 + len]) != Some(crc32fast::hash(&rest[4..8 + len])) {
+            return false;
+        }
+        if first {
+            // IHDR: width, height, bit depth 8, colour type 2 (RGB) or 3
+            // (indexed), deflate, filter 0, interlace 0 or 1.
+            if kind != b"IHDR" || len != 13 || be(&body[..4]) != Some(width) || be(&body[4..8]) != Some(height) {
+                return false;
+            }
+            if body[8] != 8 || !matches!(body[9], 2 | 3) || body[10] != 0 || body[11] != 0 || body[12] > 1 {
+                return false;
+            }
+            (first, indexed) = (false, body[9] == 3);
+        }
+        match kind {
+            b"PLTE" => palette = true,
+            b"IDAT" if indexed && !palette => return false,
+            b"tRNS" => return false,
+            _ => {}
+        }
+        rest = &rest[12 + len..];
+        if kind == b"IEND" {
+            return rest.is_empty();
+        }
+    }
+    false
 }
 
 #[cfg(test)]
@@ -163,6 +214,130 @@ mod tests {
             decode(&enc, 24, 40, 3, &mut out).unwrap();
             assert_eq!(out, img, "{colours} colours");
         }
+    }
+
+    /// `n` distinct colours, each on its own pixel, then repeated.
+    fn distinct_colours(n: usize, pixels: usize) -> Vec<u8> {
+        (0..pixels).flat_map(|i| [(i % n) as u8, ((i % n) >> 8) as u8, 7]).collect()
+    }
+
+    #[test]
+    fn exactly_256_colours_are_indexed_and_257_are_not() {
+        for (n, ty) in [(256, png::ColorType::Indexed), (257, png::ColorType::Rgb)] {
+            let img = distinct_colours(n, 20 * 30);
+            let mut enc = Vec::new();
+            encode(&img, 20, 30, 3, &mut enc).unwrap();
+            assert_eq!(colour_type_of(&enc), ty, "{n} colours");
+            let mut out = vec![0; img.len()];
+            decode(&enc, 20, 30, 3, &mut out).unwrap();
+            assert_eq!(out, img, "{n} colours");
+        }
+    }
+
+    fn png_with(
+        width: u32,
+        height: u32,
+        set: impl FnOnce(&mut png::Encoder<'_, &mut Vec<u8>>),
+        data: &[u8],
+    ) -> Vec<u8> {
+        let mut out = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut out, width, height);
+            set(&mut enc);
+            let mut w = enc.write_header().unwrap();
+            w.write_image_data(data).unwrap();
+        }
+        out
+    }
+
+    /// Files no encoder of ours makes but a hostile peer could: each is
+    /// refused for an RGB frame, or (interlaced) read correctly.
+    #[test]
+    fn hostile_pngs_are_refused_or_read_right() {
+        let (w, h) = (4u32, 3u32);
+        let mut out = vec![0; 36];
+        let rgb16 = png_with(
+            w,
+            h,
+            |e| {
+                e.set_color(png::ColorType::Rgb);
+                e.set_depth(png::BitDepth::Sixteen);
+            },
+            &[9; 72],
+        );
+        assert!(matches!(decode(&rgb16, h, w, 3, &mut out), Err(CodecError::Png(_))), "16-bit");
+        let palette_alpha = png_with(
+            w,
+            h,
+            |e| {
+                e.set_color(png::ColorType::Indexed);
+                e.set_depth(png::BitDepth::Eight);
+                e.set_palette(vec![1, 2, 3, 4, 5, 6]);
+                e.set_trns(vec![0, 255]);
+            },
+            &[0, 1, 0, 1, 1, 0, 1, 0, 0, 0, 1, 1],
+        );
+        assert!(
+            matches!(decode(&palette_alpha, h, w, 3, &mut out), Err(CodecError::Png(_))),
+            "palette with alpha is RGBA"
+        );
+        let rgba = png_with(
+            w,
+            h,
+            |e| {
+                e.set_color(png::ColorType::Rgba);
+                e.set_depth(png::BitDepth::Eight);
+            },
+            &[5; 48],
+        );
+        assert!(decode(&rgba, h, w, 3, &mut out).is_err(), "RGBA for an RGB frame");
+        let gray4 = png_with(
+            w,
+            h,
+            |e| {
+                e.set_color(png::ColorType::Grayscale);
+                e.set_depth(png::BitDepth::Four);
+            },
+            &[0x12, 0x34, 0x56, 0x78, 0x9a, 0xbc],
+        );
+        assert!(decode(&gray4, h, w, 3, &mut out).is_err(), "gray for an RGB frame");
+        let mut gray = vec![0; 12];
+        decode(&gray4, h, w, 1, &mut gray).unwrap();
+        assert_eq!(gray.len(), 12, "4-bit gray expands to one byte per pixel");
+        for f in [&rgb16, &palette_alpha, &rgba, &gray4] {
+            assert!(!whole_rgb_png(f, w, h), "not an 8-bit RGB or indexed PNG");
+        }
+    }
+
+    #[test]
+    fn whole_rgb_png_checks_structure_and_checksums_only() {
+        let img = few_colours(12, 16, 9);
+        let mut enc = Vec::new();
+        encode(&img, 12, 16, 3, &mut enc).unwrap();
+        assert!(whole_rgb_png(&enc, 16, 12));
+        assert!(!whole_rgb_png(&enc, 12, 16), "sizes swapped");
+        for cut in [1, 12, enc.len() / 2, enc.len() - 8, enc.len() - 33] {
+            assert!(!whole_rgb_png(&enc[..enc.len() - cut], 16, 12), "cut by {cut}");
+        }
+        let mut tail = enc.clone();
+        tail.push(0);
+        assert!(!whole_rgb_png(&tail, 16, 12), "a byte after IEND");
+        // The palette chunk taken out whole (its checksum goes with it).
+        let at = enc.windows(4).position(|w| w == b"PLTE").unwrap() - 4;
+        let len = u32::from_be_bytes(enc[at..at + 4].try_into().unwrap()) as usize;
+        let no_palette = [&enc[..at], &enc[at + 12 + len..]].concat();
+        assert!(!whole_rgb_png(&no_palette, 16, 12), "indexed pixels without a palette");
+        assert!(decode(&no_palette, 12, 16, 3, &mut vec![0; img.len()]).is_err());
+        for at in [8, 20, 40, enc.len() - 20] {
+            let mut flipped = enc.clone();
+            flipped[at] ^= 0x10;
+            assert!(!whole_rgb_png(&flipped, 16, 12), "a bit flipped at {at}");
+        }
+        let noisy: Vec<u8> = (0..12 * 16 * 3).map(|i: u32| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+        let mut rgb = Vec::new();
+        encode(&noisy, 12, 16, 3, &mut rgb).unwrap();
+        assert!(whole_rgb_png(&rgb, 16, 12), "an RGB PNG is fine too");
+        assert!(!whole_rgb_png(b"", 16, 12) && !whole_rgb_png(&enc[..8], 16, 12));
     }
 
     #[test]

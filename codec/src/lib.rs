@@ -20,8 +20,9 @@
 //! allocates more than the frame: they write into a caller-provided buffer
 //! of exactly the frame's size (reading `lz4-planar` interleaved, or the
 //! interleaved codecs as planes, takes one more buffer of that size; `png`
-//! also holds its row and inflate buffers, limited to a few times the
-//! frame), so a hostile header cannot make us allocate more than that.
+//! lets its decoder allocate at most max(4 frames, 1 MiB), plus inflate and
+//! row buffers of ~200 KiB), so a hostile header cannot make us allocate
+//! more than that.
 //!
 //! # Layout
 //! - [`rle`]: the thesis layouts (`rle`, `rle4`) and the run extraction that

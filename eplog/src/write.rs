@@ -74,8 +74,9 @@ pub struct WriterOptions {
     /// Viewer image channels.
     pub images: Images,
     /// Viewer images for every n-th step of an episode only (1: every step).
-    /// The images cost most of the recorder's time; the protobuf channels
-    /// always hold every step.
+    /// The protobuf channels always hold every step. (With png captures the
+    /// RGB image costs the recorder little; with other codecs, decoding and
+    /// making it PNG is most of its time.)
     pub image_every: u32,
     /// zstd level of chunks (1 keeps up with many actors; higher is smaller).
     pub zstd_level: u32,
@@ -712,33 +713,23 @@ fn viewer_images(key: &str, frame: &CaptureFrame, log_time: u64, images: Images)
 }
 
 /// A capture's RGB frame as PNG bytes for its viewer channel: a `png` frame
-/// as it is, when its header is a PNG of the frame's size (not decoded: the
-/// capture frame beside it is what the log keeps, and writing its bytes
-/// unchanged is what lets the recorder keep up with many actors, see
-/// `segdoom bench recorder`); any other codec decoded and made PNG.
+/// as it is, when it is a whole PNG of the frame's size by its structure and
+/// checksums (not decoded: writing its bytes unchanged is what lets the
+/// recorder keep up with many actors, see `segdoom bench recorder`); any
+/// other codec decoded and made PNG. A frame that fails gets no image.
 fn rgb_png(rgb: &EncodedFrame) -> Option<segdoom_proto::Bytes> {
-    if rgb.channels != 3 {
+    // A shape past the codecs' limit gets no image, whatever the codec (a
+    // viewer would inflate it).
+    if rgb.channels != 3 || segdoom_codec::checked_frame_bytes(rgb.height, rgb.width, 3).is_err() {
         return None;
     }
     if FrameKind::of(rgb).ok()? == FrameKind::Image(ImageCodec::Png) {
-        return png_header_fits(&rgb.data, rgb.width, rgb.height).then(|| rgb.data.clone());
+        return segdoom_codec::image::png_is_whole(&rgb.data, rgb.width, rgb.height).then(|| rgb.data.clone());
     }
     let pixels = decode_frame(rgb).ok()?;
     let mut png = Vec::new();
     ImageCodec::Png.encode(&pixels, rgb.height, rgb.width, 3, &mut png).ok()?;
     Some(png.into())
-}
-
-/// Whether `data` starts as a PNG of `width x height` does: the signature,
-/// then the IHDR chunk with those sizes.
-fn png_header_fits(data: &[u8], width: u32, height: u32) -> bool {
-    const SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
-    let be = |b: &[u8]| b.try_into().ok().map(u32::from_be_bytes);
-    data.len() > 33
-        && data.starts_with(SIGNATURE)
-        && &data[12..16] == b"IHDR"
-        && be(&data[16..20]) == Some(width)
-        && be(&data[20..24]) == Some(height)
 }
 
 /// Writes every `every`-th capture frame of `logs` that has RGB and a mask
@@ -822,8 +813,12 @@ mod tests {
         assert!(rgb_png(&wrong_size).is_none());
         let not_png = EncodedFrame { data: vec![0; 64].into(), ..png.clone() };
         assert!(rgb_png(&not_png).is_none());
-        let cut = EncodedFrame { data: png.data.slice(..20), ..png.clone() };
-        assert!(rgb_png(&cut).is_none());
+        for len in [20, 40, png.data.len() - 1] {
+            let cut = EncodedFrame { data: png.data.slice(..len), ..png.clone() };
+            assert!(rgb_png(&cut).is_none(), "cut at {len}");
+        }
+        let huge = EncodedFrame { height: u32::MAX, ..png.clone() };
+        assert!(rgb_png(&huge).is_none(), "a shape past the codecs' limit");
     }
 
     #[test]

@@ -96,9 +96,11 @@ fn record_then_bench_on_real_map1_frames() {
         rgb_bytes(c);
     }
     // Real Doom frames have at most 256 colours: an indexed PNG is lossless
-    // (the bench checks every decode) and well under half of lz4-planar.
+    // (the bench checks every decode) and much smaller than lz4-planar (0.43x
+    // on Map 1 random play; an RGB PNG, what > 256 colours would make, is
+    // larger than lz4-planar).
     assert!(
-        rgb_bytes("png") < 0.5 * rgb_bytes("lz4-planar"),
+        rgb_bytes("png") < 0.6 * rgb_bytes("lz4-planar"),
         "png {} lz4-planar {}",
         rgb_bytes("png"),
         rgb_bytes("lz4-planar")

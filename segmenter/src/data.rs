@@ -15,7 +15,7 @@ use crate::{Error, Result};
 /// One frame with its mask.
 #[derive(Debug, Clone)]
 pub struct Sample {
-    /// RGB, `H x W x 3` (any image codec: actors capture lz4-planar).
+    /// RGB, `H x W x 3` (any image codec: actors capture png).
     pub rgb: EncodedFrame,
     /// The ground-truth mask, `H x W`.
     pub ss: EncodedFrame,
