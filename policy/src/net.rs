@@ -1122,17 +1122,27 @@ mod tests {
 
     /// Batch-norm layers (their weight, bias and running statistics) set
     /// away from the identity they start as, so folding them is tested.
+    /// `n` uniform samples in [0, 1) from our own seeded generator: tests
+    /// run in parallel threads, which share libtorch's global one.
+    fn uniform(seeder: &mut Seeder, n: usize) -> Tensor {
+        Tensor::from_slice(&(0..n).map(|_| seeder.uniform() as f32).collect::<Vec<_>>())
+    }
+
     fn randomise_batch_norm(p: &Policy) {
         let vars = p.var_store().variables();
+        let mut seeder = Seeder(SplitMix64(7));
         tch::no_grad(|| {
-            for name in vars.keys().filter_map(|n| n.strip_suffix(".running_mean")) {
-                let n = vars[&format!("{name}.running_mean")].size()[0];
-                let opts = (Kind::Float, Device::Cpu);
+            // Sorted: the same names get the same draws in every run.
+            let mut names: Vec<&str> = vars.keys().filter_map(|n| n.strip_suffix(".running_mean")).collect();
+            names.sort_unstable();
+            for name in names {
+                let n = vars[&format!("{name}.running_mean")].size()[0] as usize;
+                let s = &mut seeder;
                 for (var, value) in [
-                    ("running_mean", Tensor::randn([n], opts) * 0.3),
-                    ("running_var", Tensor::rand([n], opts) * 1.5 + 0.2),
-                    ("weight", Tensor::rand([n], opts) + 0.5),
-                    ("bias", Tensor::randn([n], opts) * 0.2),
+                    ("running_mean", Tensor::from_slice(&s.normal(n)) * 0.3),
+                    ("running_var", uniform(s, n) * 1.5 + 0.2),
+                    ("weight", uniform(s, n) + 0.5),
+                    ("bias", Tensor::from_slice(&s.normal(n)) * 0.2),
                 ] {
                     let mut t = vars[&format!("{name}.{var}")].shallow_clone();
                     t.copy_(&value);
@@ -1199,14 +1209,16 @@ mod tests {
     /// class), `n` of them, preprocessed for `spec`.
     fn mask_like(spec: &NetworkSpec, n: i64) -> Tensor {
         let c = i64::from(spec.channels());
-        let coarse = Tensor::randint(256, [n, c, 9, 16], (Kind::Float, Device::Cpu));
+        let mut seeder = Seeder(SplitMix64(11));
+        let coarse = (uniform(&mut seeder, (n * c * 9 * 16) as usize) * 256.0).floor().view([n, c, 9, 16]);
         let full = coarse.upsample_nearest2d([i64::from(spec.height), i64::from(spec.width)], None, None);
         crate::obs::preprocess(spec, &full.to_kind(Kind::Uint8))
     }
 
     #[test]
     fn int8_acting_keeps_the_action_distribution() {
-        tch::manual_seed(11);
+        // Every input is drawn from seeded generators of our own, so the
+        // figures are the same in every run, whatever runs beside it.
         for repr in [Representation::Ss, Representation::RgbSs] {
             let spec = NetworkSpec::thesis(repr, 1);
             let p = Policy::new(spec.clone(), Device::Cpu, 5).unwrap();

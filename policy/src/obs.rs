@@ -484,7 +484,8 @@ mod tests {
         last.data = last.data.slice(..last.data.len() - 1);
         assert!(decode_batch(&spec, &bad, Device::Cpu).is_err());
         let mut bad = obs.clone();
-        let planar = &mut bad[20][0];
+        let at = (20..24).find(|&i| ImageCodec::ALL[i % ImageCodec::ALL.len()] == ImageCodec::Lz4Planar).unwrap();
+        let planar = &mut bad[at][0];
         assert_eq!(FrameKind::of(planar).unwrap(), FrameKind::Image(ImageCodec::Lz4Planar));
         planar.data = planar.data.slice(..planar.data.len() - 1);
         assert!(decode_batch(&spec, &bad, Device::Cpu).is_err());
