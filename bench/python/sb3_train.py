@@ -10,6 +10,13 @@ per step, nothing next to rendering and the network). PPO: n_steps per env,
 batch 32, 3 epochs, lr 1e-3, as the thesis-ss preset.
 
 Prints one JSON line: {"steps", "seconds", "frames_per_second", "rollouts"}.
+With --profile the run is under torch.profiler and the line also holds
+where its time went: "kernel_seconds" (self CPU time of the convolution and
+GEMM ops both sides run, as ppo_sb3.py's profile counts them), "op_seconds"
+(every op), "collect_seconds" and "train_seconds" (SB3's two phases, wall),
+"env_wait_seconds" (collect waiting on the env processes) and
+"env_cpu_seconds" (those processes' own CPU). The profiler slows the run:
+time it without --profile.
 """
 
 import argparse
@@ -112,6 +119,7 @@ def main():
     p.add_argument("--rollouts", type=int, default=2)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--spec", required=True, help="the network spec as segdoom writes it (JSON)")
+    p.add_argument("--profile", action="store_true", help="under torch.profiler, with where the time went")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     spec = json.loads(args.spec)
@@ -126,11 +134,65 @@ def main():
                 policy_kwargs=kwargs, device="cpu", seed=0, verbose=0)
     cb = Rollouts()
     total = args.envs * args.n_steps * args.rollouts
-    model.learn(total_timesteps=total, callback=cb)
+    out = {}
+    if args.profile:
+        out = profiled_learn(model, env, total, cb)
+    else:
+        model.learn(total_timesteps=total, callback=cb)
     seconds = time.perf_counter() - started
     env.close()
-    print(json.dumps({"steps": model.num_timesteps, "seconds": seconds,
-                      "frames_per_second": model.num_timesteps / seconds, "rollouts": cb.rollouts}))
+    out.update({"steps": model.num_timesteps, "seconds": seconds,
+                "frames_per_second": model.num_timesteps / seconds, "rollouts": cb.rollouts})
+    print(json.dumps(out))
+
+
+def cpu_seconds(pid):
+    """utime + stime of a process from /proc (USER_HZ 100), 0 if gone."""
+    try:
+        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / 100.0
+
+
+def profiled_learn(model, env, total, cb):
+    """model.learn under torch.profiler, timing SB3's phases and the waits on
+    the env processes (wrapping the methods, not changing what they do)."""
+    from ppo_sb3 import KERNELS
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    spent = {"collect_seconds": 0.0, "train_seconds": 0.0, "env_wait_seconds": 0.0}
+
+    def timed(obj, name, key):
+        inner = getattr(obj, name)
+
+        def wrapper(*a, **kw):
+            t = time.perf_counter()
+            try:
+                return inner(*a, **kw)
+            finally:
+                spent[key] += time.perf_counter() - t
+        setattr(obj, name, wrapper)
+
+    timed(model, "collect_rollouts", "collect_seconds")
+    timed(model, "train", "train_seconds")
+    timed(env, "step_wait", "env_wait_seconds")
+    pids = [p.pid for p in env.processes]
+    env_cpu0 = sum(cpu_seconds(p) for p in pids)
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        model.learn(total_timesteps=total, callback=cb)
+    spent["env_cpu_seconds"] = sum(cpu_seconds(p) for p in pids) - env_cpu0
+    kernels = {g: 0.0 for g in ("convolution", "gemm")}
+    ops = 0.0
+    for e in prof.key_averages():
+        s = e.self_cpu_time_total / 1e6
+        ops += s
+        for g in kernels:
+            if e.key in KERNELS[g]:
+                kernels[g] += s
+    spent.update({"kernel_seconds": kernels, "op_seconds": ops})
+    return spent
 
 
 if __name__ == "__main__":
