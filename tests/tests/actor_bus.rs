@@ -134,13 +134,21 @@ fn map1_rollouts_summaries_and_weights_over_zenoh() {
         .filter_map(|r| r.result().ok().map(|s| s.key_expr().to_string()))
         .collect();
     assert_eq!(tokens, ["segdoom/t-map1/alive/actor/a0"]);
-    let publisher = test.declare_publisher(keys::weights(&run).unwrap()).wait().unwrap();
+    // Blocking, not dropping, when the machine is too busy to send at once.
+    let publisher = test
+        .declare_publisher(keys::weights(&run).unwrap())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .unwrap();
     wait_for(2);
+    // The actor keeps only the newest weights it has not yet read, so each
+    // message must be read before the next is sent: two chunks after a put
+    // (the next one may already be on its way) the actor has stepped with it.
     publisher.put(b"not protobuf".to_vec()).wait().unwrap();
-    wait_for(3);
+    wait_for(4);
     let other = Policy::new(NetworkSpec::thesis(Representation::Rgb, 1), tch::Device::Cpu, 1).unwrap();
     publisher.put(weights("t-map1", 6, &other)).wait().unwrap();
-    wait_for(4);
+    wait_for(6);
     let v7 = Policy::new(spec, tch::Device::Cpu, 7).unwrap();
     publisher.put(weights("t-map1", 7, &v7)).wait().unwrap();
 
