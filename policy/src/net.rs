@@ -225,6 +225,14 @@ impl Cnn {
                 None => (&self.linear.ws, self.linear.bs.as_ref()),
             }
         };
+        // NCHW, although channels-last runs this forward and backward 1.3-1.4x
+        // as fast at the thesis' batch of 32 on the CPU. libtorch's
+        // channels-last batch norm sums each thread's rows in float32: on one
+        // thread SS gradients stray from float64's by 1.9e-2 of their scale
+        // (NCHW: 1.3e-5; `tests::profile_update_layouts`), and the update
+        // failed its comparison with SB3's (learner/tests/sb3_update.rs) in
+        // 9 of 10 runs: the biases that feed a batch norm then move its
+        // outputs by more than float rounding.
         let mut x = if low.is_some() { x.to_kind(Kind::BFloat16) } else { x.shallow_clone() };
         for (i, ((_, bn), &stride)) in self.convs.iter().zip(&self.strides).enumerate() {
             let (w, b) = layer(i);
@@ -665,8 +673,17 @@ impl std::fmt::Debug for Inference {
 
 /// `t` with NHWC strides under its NCHW shape: what libtorch's convolutions
 /// take as channels-last (tch has no `memory_format` argument).
+///
+/// The strides are set outright. libtorch ignores a size-1 dimension's stride
+/// when it asks whether a tensor is contiguous, so permuting a one-channel
+/// tensor (an SS observation) and back kept its NCHW strides, and the first
+/// convolution ran NCHW: acting's SS forward pass (batch 2) took ~1.15x as
+/// long that way (`tests::profile_inference`, folded NCHW against
+/// channels-last).
 fn to_channels_last(t: &Tensor) -> Tensor {
-    t.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+    let s = t.size();
+    let [n, c, h, w] = s[..] else { return t.shallow_clone() };
+    t.permute([0, 2, 3, 1]).contiguous().as_strided([n, c, h, w], [h * w * c, 1, w * c, c], None)
 }
 
 /// Eval-mode batch norm after a layer of weight `w` (`[out, ...]`) and bias
@@ -1262,6 +1279,102 @@ mod tests {
         let v = Tensor::randn([5, 4], (Kind::Float, Device::Cpu));
         let (a, b) = (mlp.inference().unwrap().forward(&v), mlp.inference_as(ActPrecision::Int8).unwrap().forward(&v));
         assert!(a.logits.equal(&b.logits) && a.values.equal(&b.values));
+    }
+
+    /// The extractor's layers applied to `x` in the layout it comes in
+    /// (libtorch keeps a channels-last input channels-last throughout).
+    fn features_in(cnn: &Cnn, x: &Tensor, train: bool) -> Tensor {
+        let mut x = x.shallow_clone();
+        for ((conv, bn), &s) in cnn.convs.iter().zip(&cnn.strides) {
+            x = x.conv2d(&conv.ws, conv.bs.as_ref(), [s, s], [0, 0], [1, 1], 1).apply_t(bn, train).relu();
+        }
+        x.flatten(1, -1).linear(&cnn.linear.ws, cnn.linear.bs.as_ref()).apply_t(&cnn.bn, train).relu()
+    }
+
+    /// The extractor in float64, NCHW, with leaf copies of the convolution
+    /// weights to read gradients from: the ground truth for the layouts.
+    fn f64_features(cnn: &Cnn, x: &Tensor, train: bool) -> (Tensor, Vec<Tensor>) {
+        let d = |t: &Tensor| t.detach().to_kind(Kind::Double);
+        let bn = |x: &Tensor, bn: &nn::BatchNorm| {
+            let (w, b) = (bn.ws.as_ref().map(d), bn.bs.as_ref().map(d));
+            let (m, v) = (d(&bn.running_mean), d(&bn.running_var));
+            Tensor::batch_norm(x, w.as_ref(), b.as_ref(), Some(&m), Some(&v), train, 0.1, BN_EPS, false)
+        };
+        let mut x = d(x);
+        let mut leaves = Vec::new();
+        for ((conv, norm), &s) in cnn.convs.iter().zip(&cnn.strides) {
+            let w = d(&conv.ws).set_requires_grad(true);
+            x = bn(&x.conv2d(&w, conv.bs.as_ref().map(d).as_ref(), [s, s], [0, 0], [1, 1], 1), norm).relu();
+            leaves.push(w);
+        }
+        let x = x.flatten(1, -1).linear(&d(&cnn.linear.ws), cnn.linear.bs.as_ref().map(d).as_ref());
+        (bn(&x, &cnn.bn).relu(), leaves)
+    }
+
+    #[test]
+    fn channels_last_has_nhwc_strides_whatever_the_channels() {
+        for [n, c, h, w] in [[2i64, 1, 5, 7], [2, 4, 5, 7], [1, 3, 6, 4], [1, 1, 3, 3]] {
+            let t = Tensor::arange(n * c * h * w, (Kind::Float, Device::Cpu)).view([n, c, h, w]);
+            let cl = to_channels_last(&t);
+            assert!(cl.equal(&t), "{:?}: values moved", t.size());
+            assert_eq!(cl.stride(), [h * w * c, 1, w * c, c], "{:?}", t.size());
+            // What the strides are for: libtorch runs the convolution
+            // channels-last (its output says so), one channel or not. With
+            // one channel, permuting and back kept NCHW strides here.
+            let k = Tensor::ones([8, c, 2, 2], (Kind::Float, Device::Cpu));
+            let out = cl.conv2d(&k, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+            assert_eq!(out.stride()[1], 1, "{:?}: the convolution ran NCHW", t.size());
+            assert!(out.allclose(&t.conv2d(&k, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1), 1e-5, 1e-5, false));
+        }
+        // Anything but 4-d passes through.
+        let v = Tensor::ones([3, 4], (Kind::Float, Device::Cpu));
+        assert_eq!(to_channels_last(&v).stride(), v.stride());
+    }
+
+    /// Why the update stays NCHW: its forward and backward at the thesis
+    /// batch in both layouts, time and the convolution gradients' distance to
+    /// float64's: `cargo test --release -p segdoom-policy --lib
+    /// profile_update_layouts -- --ignored --nocapture`.
+    #[test]
+    #[ignore = "a timing profile, not a check"]
+    fn profile_update_layouts() {
+        for repr in [Representation::Ss, Representation::RgbSs] {
+            let spec = NetworkSpec::thesis(repr, 1);
+            let p = Policy::new(spec.clone(), Device::Cpu, 1).unwrap();
+            let cnn = p.cnn.as_ref().unwrap();
+            let shape = [32, i64::from(spec.channels()), i64::from(spec.height), i64::from(spec.width)];
+            let x = Tensor::rand(shape, (Kind::Float, Device::Cpu));
+            let weights: Vec<Tensor> = cnn.convs.iter().map(|(c, _)| c.ws.shallow_clone()).collect();
+            let gradients = |f: &dyn Fn() -> Tensor| {
+                for w in &weights {
+                    let mut g = w.grad();
+                    if g.defined() {
+                        let _ = g.zero_();
+                    }
+                }
+                let out = f();
+                (&out * &out).sum(Kind::Float).backward();
+                weights.iter().map(|w| w.grad().copy()).collect::<Vec<_>>()
+            };
+            let (out, leaves) = f64_features(cnn, &x, true);
+            (&out * &out).sum(Kind::Double).backward();
+            let exact: Vec<Tensor> = leaves.iter().map(|l| l.grad().to_kind(Kind::Float)).collect();
+            let error = |g: Vec<Tensor>| g.iter().zip(&exact).map(|(g, e)| rel_diff(g, e)).fold(0.0, f64::max);
+            for threads in [1, 2] {
+                tch::set_num_threads(threads);
+                let nchw = || features_in(cnn, &x, true);
+                let cl = || features_in(cnn, &to_channels_last(&x), true);
+                let (en, ec) = (error(gradients(&nchw)), error(gradients(&cl)));
+                let step = |f: &dyn Fn() -> Tensor| time_ms(|| f().sum(Kind::Float).backward());
+                let (tn, tc) = (step(&nchw), step(&cl));
+                println!(
+                    "{repr:?}, threads {threads}, batch 32, extractor forward+backward: NCHW {tn:.1} ms, \
+                     channels-last {tc:.1} ms ({:.2}x); convolution gradients from float64's: NCHW {en:.1e}, \
+                     channels-last {ec:.1e}",
+                    tn / tc
+                );
+            }
+        }
     }
 
     /// Milliseconds per call of `f`, the median of 7 rounds of 20 calls.
