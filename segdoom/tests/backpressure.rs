@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use prost::Message;
-use segdoom_proto::v1::{EncodedFrame, EnvSteps, RolloutChunk, SegmentReply, SegmentRequest, Step};
+use segdoom_proto::v1::{ComponentStats, EncodedFrame, EnvSteps, RolloutChunk, SegmentReply, SegmentRequest, Step};
 use zenoh::Wait;
 
 mod common;
@@ -81,6 +81,17 @@ fn stop(mut child: Child) {
     }
 }
 
+/// The two floods run one at a time: each measures a service's rate beside
+/// its flood, and on CI's two cores the other test's service (the segmenter
+/// answers ~50 requests/s with its network) would be in that measurement.
+/// Run side by side, the learner's rate during its flood moved -30 to +4 %
+/// (CI, stop 32: -29.6 %, over the 25 % bound).
+static ONE_FLOOD_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_flood_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_FLOOD_AT_A_TIME.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 fn save_small_model(path: &Path) {
     use segdoom_segmenter::model::{Backbone, ModelSpec, Segmenter};
     Segmenter::new(ModelSpec::new(Backbone::Small), tch::Device::Cpu).save(path).unwrap();
@@ -88,6 +99,7 @@ fn save_small_model(path: &Path) {
 
 #[test]
 fn a_flood_of_large_requests_stays_within_the_segmenters_cap() {
+    let _alone = one_flood_at_a_time();
     const QUEUE_MIB: u64 = 128;
     const FLOOD: u64 = 20;
     const SIZE: usize = 50_000_000;
@@ -303,12 +315,37 @@ impl PeakRss {
 /// The issue's flood rate, 2 GB of 50 MB messages in 2 minutes: one every 3 s.
 const FLOOD_EVERY: Duration = Duration::from_secs(3);
 
-/// Samples the learner trained per second over `seconds`, read from its
-/// stats (`steps`, published every second).
-fn trained_rate(ep: &str, run: &str, seconds: f64) -> f64 {
-    let (s0, t0) = (learner_stat(&run_status(ep, run), "steps"), Instant::now());
-    std::thread::sleep(Duration::from_secs_f64(seconds));
-    (learner_stat(&run_status(ep, run), "steps") - s0) / t0.elapsed().as_secs_f64()
+/// The learner's `steps` as its stats messages carry them (one after every
+/// update: ~9 a second here), with when each arrived.
+struct StepsSeen {
+    seen: Arc<std::sync::Mutex<Vec<(Instant, f64)>>>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+impl StepsSeen {
+    fn follow(session: &zenoh::Session, run: &str) -> Self {
+        let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let s = seen.clone();
+        let subscriber = session
+            .declare_subscriber(format!("segdoom/{run}/stats/learner"))
+            .callback(move |sample| {
+                let Ok(stats) = ComponentStats::decode(&*sample.payload().to_bytes()) else { return };
+                if let Some(&steps) = stats.values.get("steps") {
+                    s.lock().unwrap().push((Instant::now(), steps));
+                }
+            })
+            .wait()
+            .unwrap();
+        Self { seen, _subscriber: subscriber }
+    }
+
+    /// Samples trained per second between `from` and `to` (the last
+    /// message before each).
+    fn rate(&self, from: Instant, to: Instant) -> f64 {
+        let seen = self.seen.lock().unwrap();
+        let at = |t: Instant| seen.iter().take_while(|(when, _)| *when <= t).last().map_or(0.0, |(_, s)| *s);
+        (at(to) - at(from)) / (to - from).as_secs_f64()
+    }
 }
 
 /// Chunks the learner refused, for any reason.
@@ -320,14 +357,16 @@ fn rejected(s: &std::collections::BTreeMap<(String, String), std::collections::B
 }
 
 /// The learner under the issue's flood (50 MB rollouts on a live actor's
-/// key, one every 3 s: 20 s here, the issue's 2 minutes under
-/// `SEGDOOM_FAULTS_FULL=1`) while a 2-actor CartPole run trains: its
+/// key, one every 3 s: in 6-s windows between quiet ones, 18 s of flood
+/// here, the issue's 2 minutes under `SEGDOOM_FAULTS_FULL=1`) while a
+/// 2-actor CartPole run trains: its
 /// resident memory stays within what it is configured to hold (its queue
 /// and one message, in zenoh's buffers and copied out of them) + 20 %,
 /// every flood message is refused and counted, and training goes on at
 /// nearly its speed.
 #[test]
 fn a_flood_of_large_rollouts_stays_within_the_learners_cap() {
+    let _alone = one_flood_at_a_time();
     const QUEUE_MIB: u64 = 64;
     const MAX_MESSAGE_MIB: u64 = 64;
     const SIZE: usize = 50_000_000;
@@ -360,12 +399,20 @@ fn a_flood_of_large_rollouts_stays_within_the_learners_cap() {
         assert!(started.elapsed() < Duration::from_secs(90), "no updates: {}", train_log());
         std::thread::sleep(Duration::from_millis(500));
     }
-    let measure = if full { 30.0 } else { 10.0 };
-    let before = trained_rate(&ep, run, measure);
+    // Quiet and flooded windows alternate, quiet first and last, so that
+    // the rate's drift on a shared machine (quiet windows of one run have
+    // differed by 12-18 %) falls on both alike; a flooded window carries
+    // the issue's rate, one message every 3 s.
+    const WINDOW: Duration = Duration::from_secs(6);
+    let flooded_windows = (flood_for.as_secs_f64() / WINDOW.as_secs_f64()).round() as u32;
+    let watcher = open(&ep);
+    let steps = StepsSeen::follow(&watcher, run);
     let (baseline_kb, refused_before) =
         (status_kb(pid, "VmRSS:"), learner_stat(&run_status(&ep, run), "rejected_malformed"));
 
     let peak = PeakRss::start(pid);
+    let t0 = Instant::now() + Duration::from_secs(1);
+    let window = |i: u32| (t0 + WINDOW * i, t0 + WINDOW * (i + 1));
     let flooder = {
         let (ep, key) = (ep.clone(), format!("segdoom/{run}/rollout/actor-0"));
         std::thread::spawn(move || {
@@ -385,44 +432,62 @@ fn a_flood_of_large_rollouts_stays_within_the_learners_cap() {
                 ..RolloutChunk::default()
             }
             .encode_to_vec();
-            let started = Instant::now();
             let mut sent = 0u32;
-            while started.elapsed() < flood_for {
-                let payload = if sent.is_multiple_of(2) { noise.clone() } else { chunk.clone() };
-                // Block: zenoh drops a put that does not fit its send queue
-                // by default, and a 50 MB message never does.
-                session
-                    .put(key.as_str(), payload)
-                    .congestion_control(zenoh::qos::CongestionControl::Block)
-                    .wait()
-                    .unwrap();
-                sent += 1;
-                std::thread::sleep((FLOOD_EVERY * sent).saturating_sub(started.elapsed()));
+            // Windows 1, 3, 5, ...: at their start and FLOOD_EVERY later.
+            for k in 0..flooded_windows {
+                let start = t0 + WINDOW * (2 * k + 1);
+                for at in [start, start + FLOOD_EVERY] {
+                    std::thread::sleep(at.saturating_duration_since(Instant::now()));
+                    let payload = if sent.is_multiple_of(2) { noise.clone() } else { chunk.clone() };
+                    // Block: zenoh drops a put that does not fit its send queue
+                    // by default, and a 50 MB message never does.
+                    session
+                        .put(key.as_str(), payload)
+                        .congestion_control(zenoh::qos::CongestionControl::Block)
+                        .wait()
+                        .unwrap();
+                    sent += 1;
+                }
             }
             let _ = session.close().wait();
             sent
         })
     };
-    let during = trained_rate(&ep, run, flood_for.as_secs_f64() - 1.0);
     let sent = flooder.join().unwrap();
-    std::thread::sleep(Duration::from_secs(2));
+    let end = window(2 * flooded_windows).1;
+    std::thread::sleep(end.saturating_duration_since(Instant::now()) + Duration::from_millis(500));
     let peak_kb = peak.stop();
     let s = run_status(&ep, run);
     let refused = rejected(&s) - refused_before;
-    let after = trained_rate(&ep, run, measure);
+    let rates = |flooded: bool| -> Vec<f64> {
+        (0..=2 * flooded_windows)
+            .filter(|i| (i % 2 == 1) == flooded)
+            .map(|i| {
+                let (from, to) = window(i);
+                steps.rate(from, to)
+            })
+            .collect()
+    };
+    let (quiet_rates, flood_rates) = (rates(false), rates(true));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (quiet, during) = (mean(&quiet_rates), mean(&flood_rates));
     let mb = |kb: u64| kb as f64 / 1024.0;
     eprintln!(
-        "learner flood: {sent} x {} MB in {:.0} s; refused {refused}; RSS baseline {:.0} MiB, peak {:.0} MiB (+{:.0} \
-         MiB), queue cap {QUEUE_MIB} MiB, max message {MAX_MESSAGE_MIB} MiB",
+        "learner flood: {sent} x {} MB in {flooded_windows} windows of {:.0} s; refused {refused}; RSS baseline {:.0} \
+         MiB, peak {:.0} MiB (+{:.0} MiB), queue cap {QUEUE_MIB} MiB, max message {MAX_MESSAGE_MIB} MiB",
         SIZE / 1_000_000,
-        flood_for.as_secs_f64(),
+        WINDOW.as_secs_f64(),
         mb(baseline_kb),
         mb(peak_kb),
         mb(peak_kb.saturating_sub(baseline_kb))
     );
+    let show = |v: &[f64]| v.iter().map(|r| format!("{r:.0}")).collect::<Vec<_>>().join(" ");
     eprintln!(
-        "samples trained/s: {before:.0} before, {during:.0} during ({:+.1} %), {after:.0} after",
-        100.0 * (during / before - 1.0)
+        "samples trained/s over {:.0}-s windows: quiet {quiet:.0} ({}), flooded {during:.0} ({}): {:+.1} %",
+        WINDOW.as_secs_f64(),
+        show(&quiet_rates),
+        show(&flood_rates),
+        100.0 * (during / quiet - 1.0)
     );
     let _ = Command::new("kill").args(["-INT", &train.id().to_string()]).status();
     let mut train = train;
@@ -441,5 +506,8 @@ fn a_flood_of_large_rollouts_stays_within_the_learners_cap() {
     // The issue's bound is < 10 %; CI's machine is noisy and the flood's
     // sender shares its two cores, so the lean run only checks that the
     // flood does not throttle training (the full run's figure is reported).
-    assert!(during > 0.75 * before, "{during:.0} samples/s during the flood, {before:.0} before");
+    assert!(quiet > 0.0, "the learner trained nothing in its quiet windows: {}", train_log());
+    assert!(during > 0.75 * quiet, "{during:.0} samples/s in the flooded windows, {quiet:.0} in the quiet ones");
+    drop(steps);
+    let _ = watcher.close().wait();
 }
