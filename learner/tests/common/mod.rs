@@ -88,7 +88,11 @@ pub fn same_training_outputs(
         // Only float rounding separates the first pair.
         assert!(diff(a, b) <= 1e-6 * (1.0 + scale(a)), "{name}: the batch-norm-fed biases change the {what}");
         let d = diff(a, c);
-        assert!(d <= 2e-5 + 1e-4 * scale(a), "{name}: train-mode {what} differ from {reference}'s by {d}");
+        // 2e-4 relative: on an AVX-512 CPU (AMD EPYC, avx512_bf16) oneDNN's
+        // kernels round differently enough that eight Adam steps leave the
+        // recurrent CNN's values 1.29e-4 apart at scale 0.87 (1.5e-4
+        // relative; its logits 7e-6), over the 1e-4 that held elsewhere.
+        assert!(d <= 2e-5 + 2e-4 * scale(a), "{name}: train-mode {what} differ from {reference}'s by {d}");
     }
 }
 
