@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use segdoom_codec::{ImageCodec, MaskShape, encode_image};
 use segdoom_policy::{NetworkSpec, Representation};
-use segdoom_proto::v1::{EncodedFrame, GameVariables};
+use segdoom_proto::v1::GameVariables;
 use serde::{Deserialize, Serialize};
 
 use crate::game::{DoomGame, GameConfig};
@@ -123,21 +123,9 @@ impl EnvConfig {
     }
 }
 
-/// An observation, for the policy and for the wire.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct EnvObs {
-    /// The policy's image input, `[C, H, W]` bytes (empty for vectors).
-    pub input: Vec<u8>,
-    /// The policy's vector input (empty for images).
-    pub vector: Vec<f32>,
-    /// The frames a rollout step carries (the newest only, for SS(k)).
-    pub frames: Vec<EncodedFrame>,
-    /// With capture on: the RGB frame (png) and the ground-truth mask, for
-    /// episode logs; empty otherwise.
-    pub capture: Vec<EncodedFrame>,
-    /// With capture on: the game variables this frame shows.
-    pub capture_vars: Option<GameVariables>,
-}
+/// An observation, for the policy and for the wire (defined beside the
+/// policy's forward pass, which reads its inputs).
+pub use segdoom_inference::EnvObs;
 
 /// What an episode did.
 #[derive(Debug, Clone, Default, PartialEq)]

@@ -7,10 +7,13 @@
 //! rollouts and episode summaries out on zenoh, weights in.
 //!
 //! # Layout
-//! - [`service`]: [`service::ActorConfig`] and the actor loop.
+//! - [`config`]: [`config::ActorConfig`], the `[actor]` settings.
+//! - [`service`]: the actor loop.
 //! - [`vec_env`]: the environments, one thread each, restarted when they fail.
 //! - [`env`]: one environment (deathmatch or Gymnasium) behind one interface.
-//! - [`acting`]: the batched policy network or random actions; weight checks.
+//! - acting (the batched policy network or random actions, weight checks)
+//!   and central inference are `segdoom-inference`'s, shared with the
+//!   service that runs beside the learner.
 //! - [`game`]: [`game::GameConfig`] (the thesis game, DESIGN.md section 5) and
 //!   [`game::DoomGame`], one engine instance.
 //! - [`gym`]: any Gymnasium environment with discrete actions and Box observations.
@@ -24,11 +27,9 @@
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
-pub mod acting;
 pub mod actions;
-mod ask;
 pub mod bots;
-pub mod central;
+pub mod config;
 pub mod env;
 pub mod game;
 pub mod gym;
@@ -58,6 +59,12 @@ pub enum Error {
     /// A frame could not be encoded.
     #[error(transparent)]
     Codec(#[from] segdoom_codec::CodecError),
+    /// Acting failed: the network, its weights, or central inference.
+    #[error(transparent)]
+    Inference(#[from] segdoom_inference::Error),
+    /// The shared plumbing failed (asking a service).
+    #[error(transparent)]
+    Common(#[from] segdoom_common::Error),
 }
 
 impl From<pyo3::PyErr> for Error {

@@ -11,8 +11,8 @@ use segdoom_codec::{ImageCodec, encode_image};
 use segdoom_common::keys::{self, RunId};
 use segdoom_proto::v1::{SegmentReply, SegmentRequest};
 
-use crate::ask::{Service, Verdict};
 use crate::{Error, Result};
+use segdoom_common::ask::{Service, Verdict};
 
 /// Where an SS observation comes from.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

@@ -19,14 +19,16 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{Context, bail};
 use pyo3::prelude::*;
-use segdoom_actor::acting::PolicyKind;
-use segdoom_actor::central::{InferenceMode, ServeConfig};
+use segdoom_actor::config::ActorConfig;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
 use segdoom_actor::game::GameConfig;
-use segdoom_actor::service::{ActorConfig, ActorReport};
+use segdoom_actor::service::ActorReport;
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, RunId};
 use segdoom_common::shutdown::Shutdown;
+use segdoom_inference::InferenceMode;
+use segdoom_inference::PolicyKind;
+use segdoom_inference::serve::ServeConfig;
 use segdoom_policy::{ActPrecision, Agreement, Representation};
 use serde::Serialize;
 use zenoh::Wait;
@@ -274,7 +276,7 @@ fn actor_run(
         let serve = ServeConfig::new(RunId::new(config.run.clone())?, config.env.spec()?, "cpu");
         let (stop, serving) = Shutdown::new();
         std::thread::scope(|s| {
-            let service = s.spawn(|| segdoom_actor::central::serve(&bus.counter, &serve, &serving));
+            let service = s.spawn(|| segdoom_inference::serve::serve(&bus.counter, &serve, &serving));
             // Let its queryable reach the actor's session.
             std::thread::sleep(std::time::Duration::from_millis(300));
             let report = segdoom_actor::service::run(&config, &bus.actor, Some(args.steps), &shutdown);
@@ -513,7 +515,7 @@ fn int8_check(game: &GameConfig, args: &ActorBenchArgs, repr: Representation) ->
         let x = tch::Tensor::from_slice(&obs.input).view([1, c, h, w]);
         let out = reference.forward(&segdoom_policy::obs::preprocess(&spec, &x));
         let log_p: Vec<f32> = Vec::try_from(out.logits.log_softmax(-1, tch::Kind::Float).view(-1))?;
-        let action = segdoom_actor::acting::sample(&log_p, &mut rng);
+        let action = segdoom_inference::acting::sample(&log_p, &mut rng);
         seen.extend_from_slice(&obs.input);
         obs = env.step(action)?.next;
     }

@@ -13,12 +13,12 @@ use anyhow::{Context, bail};
 
 use crate::actor::median;
 
-use segdoom_actor::acting::PolicyKind;
+use segdoom_actor::config::ActorConfig;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
-use segdoom_actor::service::ActorConfig;
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, RunId};
 use segdoom_common::shutdown::Shutdown;
+use segdoom_inference::PolicyKind;
 use segdoom_learner::buffer::{Carry, Memory, Rollout};
 use segdoom_learner::ppo::PpoConfig;
 use segdoom_policy::{NetworkSpec, Policy, Precision, Representation, SplitMix64};

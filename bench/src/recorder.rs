@@ -10,13 +10,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use prost::Message;
-use segdoom_actor::acting::PolicyKind;
+use segdoom_actor::config::ActorConfig;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
-use segdoom_actor::service::ActorConfig;
 use segdoom_codec::{ImageCodec, encode_image};
 use segdoom_common::bus::BusArgs;
 use segdoom_common::shutdown::Shutdown;
 use segdoom_eplog::write::{Images, LogWriter, WriterOptions, decode_frame, default_image_workers};
+use segdoom_inference::PolicyKind;
 use segdoom_proto::v1::CaptureFrame;
 use serde::Serialize;
 use zenoh::Wait;

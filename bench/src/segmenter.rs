@@ -15,13 +15,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use prost::Message;
-use segdoom_actor::acting::PolicyKind;
+use segdoom_actor::config::ActorConfig;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
 use segdoom_actor::segment::SsSource;
-use segdoom_actor::service::ActorConfig;
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{ComponentId, RunId};
 use segdoom_common::shutdown::Shutdown;
+use segdoom_inference::PolicyKind;
 use segdoom_proto::v1::{SegmentReply, SegmentRequest};
 use segdoom_segmenter::model::{Backbone, ModelSpec, Segmenter};
 use segdoom_segmenter::serve::{ServeConfig, ServeReport, serve};

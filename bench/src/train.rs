@@ -146,11 +146,10 @@ fn limit(sb3_seconds: f64, ratio: f64, steps: u64, engine_ms: f64, p: &serde_jso
     })
 }
 
-fn segdoom_side(config: &TrainConfig, dir: &std::path::Path) -> anyhow::Result<f64> {
+fn segdoom_side(config: &TrainConfig, dir: &std::path::Path, exe: &std::path::Path) -> anyhow::Result<f64> {
     std::fs::create_dir_all(dir)?;
     let path = dir.join("bench.toml");
     std::fs::write(&path, toml::to_string(config)?)?;
-    let exe = std::env::current_exe().context("cannot find the segdoom binary")?;
     let started = Instant::now();
     let out = Command::new(exe)
         .arg("train")
@@ -219,8 +218,8 @@ fn num_cpus() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
 }
 
-/// Runs the benchmark.
-pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
+/// Runs the benchmark; `exe` is the segdoom binary whose `train` it times.
+pub fn train(args: TrainBenchArgs, exe: &std::path::Path) -> anyhow::Result<()> {
     let mut config = run_config::load(&Source::Preset(args.preset.clone()), None, |c| {
         if let (Some(w), segdoom_actor::env::EnvConfig::Doom(d)) = (&args.wad, &mut c.actor.env) {
             d.game.wad = Some(w.clone());
@@ -236,7 +235,7 @@ pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
     let theirs = dir.path().join("sb3");
     std::fs::create_dir_all(&theirs)?;
     tracing::info!(n_steps = args.n_steps, rollouts = args.rollouts, precision = ?config.learner.precision, "segdoom train");
-    let segdoom_seconds = segdoom_side(&config, &dir.path().join("segdoom"))?;
+    let segdoom_seconds = segdoom_side(&config, &dir.path().join("segdoom"), exe)?;
     tracing::info!("SB3 PPO with SubprocVecEnv");
     let sb3_seconds = sb3_side(&config, args.n_steps, args.rollouts, false, &theirs)?["seconds"]
         .as_f64()
@@ -244,7 +243,7 @@ pub fn train(args: TrainBenchArgs) -> anyhow::Result<()> {
     tracing::info!("segdoom train, precision bf16");
     let mut low = config.clone();
     low.learner.precision = Precision::Bf16;
-    let bf16_seconds = segdoom_side(&low, &dir.path().join("segdoom-bf16"))?;
+    let bf16_seconds = segdoom_side(&low, &dir.path().join("segdoom-bf16"), exe)?;
     let total = config.learner.ppo.total_steps;
     let ratio = sb3_seconds / segdoom_seconds;
     let limit = if args.profile {

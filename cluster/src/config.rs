@@ -10,8 +10,8 @@
 
 use std::path::{Path, PathBuf};
 
+use segdoom_actor::config::ActorConfig;
 use segdoom_actor::env::EnvConfig;
-use segdoom_actor::service::ActorConfig;
 use segdoom_common::Error::ConfigValue;
 use segdoom_common::bus::BusConfig;
 use segdoom_common::config::Validate;

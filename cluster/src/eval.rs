@@ -5,21 +5,27 @@
 //! The same actor role as in training plays, on the caller's session under
 //! a run of its own; a checkpoint's weights are served on `weights/latest`
 //! by the learner's own [`Latest`], so nothing here is a second code path.
+//! [`run`] is `segdoom eval` around it: the config, an in-process
+//! segmentation service for `--segmenter`, and the printed summary.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::mpsc::channel;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use segdoom_actor::service::ActorConfig;
+use segdoom_actor::config::ActorConfig;
+use segdoom_common::bus::{BusArgs, Mode, free_loopback_endpoint};
 use segdoom_common::keys::{self, RunId};
 use segdoom_common::presence::Latest;
-use segdoom_common::shutdown::Shutdown;
+use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
+use segdoom_inference::PolicyKind;
 use segdoom_learner::metrics::EpisodeCsv;
 use segdoom_proto::v1::EpisodeSummary;
 use serde::Serialize;
 use zenoh::Wait;
 
+use crate::args::{RunArgs, WadArgs};
+use crate::config::{DEFAULT_PRESET, Maps, Source};
 use crate::{Error, Result};
 
 /// What an evaluation plays.
@@ -374,4 +380,228 @@ pub fn evaluate_bots(job: &BotsJob<'_>, shutdown: &Shutdown) -> Result<Vec<segdo
         return Err(Error::Run(format!("the engines stopped after {} of {} episodes", done.len(), job.episodes)));
     }
     Ok(done)
+}
+
+/// What `segdoom eval` was asked for: its flags.
+#[derive(Debug, Clone, Default)]
+pub struct EvalRequest {
+    /// The run config, the run and the bus.
+    pub run: RunArgs,
+    /// A run directory whose checkpoint plays (its config.toml is the
+    /// default config).
+    pub checkpoint: Option<PathBuf>,
+    /// Play uniformly random actions.
+    pub random: bool,
+    /// The built-in bots' baseline instead of an agent.
+    pub bots_only: bool,
+    /// Act on masks predicted by this segmentation model, served in-process.
+    pub segmenter: Option<PathBuf>,
+    /// The backbone of a torchvision export given as `segmenter`.
+    pub segmenter_backbone: Option<segdoom_segmenter::model::Backbone>,
+    /// Episodes to play.
+    pub episodes: u64,
+    /// Environments in parallel [default: the config's].
+    pub envs: Option<u32>,
+    /// Sample actions instead of taking the most likely one.
+    pub stochastic: bool,
+    /// Seed of the games and of sampling.
+    pub seed: u64,
+    /// One row per episode goes here (CSV).
+    pub out: Option<PathBuf>,
+    /// Record the evaluation into MCAP episode logs here.
+    pub record: Option<PathBuf>,
+    /// Print the summary as JSON instead of a table.
+    pub json: bool,
+    /// Where to play.
+    pub wad: WadArgs,
+}
+
+/// A runtime for zenoh's I/O while the evaluation plays on this thread.
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|source| Error::Io { what: "cannot start the async runtime".into(), source })
+}
+
+fn json(value: &impl Serialize) -> Result<String> {
+    serde_json::to_string_pretty(value).map_err(|e| Error::Run(format!("cannot write the summary as JSON: {e}")))
+}
+
+/// Runs `segdoom eval`: plays the episodes and prints the summary.
+pub fn run(args: &EvalRequest) -> Result<()> {
+    if args.bots_only {
+        return run_bots(args);
+    }
+    if args.checkpoint.is_none() && !args.random {
+        return Err(Error::Run(
+            "say what plays: --checkpoint RUN_DIR (a trained policy), --random or --bots-only".into(),
+        ));
+    }
+    let default = match &args.checkpoint {
+        Some(dir) => Source::File(dir.join("config.toml")),
+        None => Source::Preset(DEFAULT_PRESET.into()),
+    };
+    let mut wad = Ok(());
+    let loaded = args.run.load(default, Maps::Needed, |c| {
+        if let Some(n) = args.envs {
+            c.actor.envs = n;
+        }
+        c.actor.seed = args.seed;
+        c.actor.deterministic = !args.stochastic;
+        c.actor.policy = if args.random { PolicyKind::Random } else { PolicyKind::Network };
+        wad = args.wad.apply(c);
+        if args.segmenter.is_some()
+            && let segdoom_actor::env::EnvConfig::Doom(d) = &mut c.actor.env
+        {
+            d.ss_source = segdoom_actor::segment::SsSource::Model;
+        }
+    })?;
+    wad?;
+    let segmenter = match &args.segmenter {
+        Some(given) => {
+            let segdoom_actor::env::EnvConfig::Doom(d) = &loaded.config.actor.env else {
+                return Err(Error::Run(format!(
+                    "--segmenter predicts ViZDoom masks, and this config plays {:?}",
+                    loaded.config.run
+                )));
+            };
+            if d.representation == segdoom_policy::spec::Representation::Rgb {
+                return Err(Error::Run(
+                    "--segmenter: this policy sees RGB only (representation = \"rgb\"); predicted masks change nothing"
+                        .into(),
+                ));
+            }
+            let device = segdoom_policy::parse_device(&loaded.config.actor.device)?;
+            Some(segdoom_segmenter::jobs::load(given, args.segmenter_backbone, device, false)?)
+        }
+        None => None,
+    };
+    // Its own loopback router unless the command line says where the bus
+    // is (the run's [bus] is where it trained, maybe a router long gone).
+    let mut bus = args.run.bus.as_role(segdoom_common::tls::Role::Actor);
+    if bus.connect.is_empty() && bus.listen.is_empty() && bus.zenoh_config.is_none() && bus.tls.is_none() {
+        bus = BusArgs {
+            mode: Some(Mode::Router),
+            listen: vec![free_loopback_endpoint()?],
+            no_multicast_scouting: true,
+            ..bus
+        };
+    }
+    let runtime = runtime()?;
+    let _guard = runtime.enter();
+    let session = runtime.block_on(bus.open())?;
+    let (trigger, shutdown) = Shutdown::new();
+    runtime.block_on(async { trigger_on_signals(trigger) });
+    let job = EvalJob {
+        actor: loaded.config.actor.clone(),
+        checkpoint: args.checkpoint.as_deref(),
+        episodes: args.episodes,
+        out: args.out.as_deref(),
+        progress: !args.json,
+        record: args.record.as_deref(),
+    };
+    // The model moves onto the service's thread (tch modules are Send, not Sync).
+    let eps = match segmenter {
+        None => evaluate(&job, &session, &shutdown),
+        Some(model) => {
+            let (stop_service, service_shutdown) = Shutdown::new();
+            let config = segdoom_segmenter::serve::ServeConfig {
+                run: RunId::new(eval_run())?,
+                id: segdoom_common::keys::ComponentId::new("eval".to_string())?,
+                // Only this evaluation's envs ask, one frame each per step:
+                // a batch of all of them is complete, and waiting for more
+                // would add max_wait to every step.
+                max_batch: (loaded.config.actor.envs as usize).max(1),
+                max_wait: Duration::from_millis(5),
+                stats_interval_s: 10.0,
+                max_requests: None,
+            };
+            std::thread::scope(|s| {
+                let (session, service_shutdown) = (&session, &service_shutdown);
+                let service =
+                    s.spawn(move || segdoom_segmenter::serve::serve(session, &model, &config, service_shutdown));
+                let eps = evaluate(&job, session, &shutdown);
+                stop_service.trigger();
+                let report =
+                    service.join().map_err(|_| Error::Run("the segmentation service thread panicked".into()))??;
+                tracing::info!(frames = report.frames, mean_batch = report.mean_batch, "segmentation service stopped");
+                Ok::<_, Error>(eps)
+            })?
+        }
+    };
+    let _ = runtime.block_on(async { session.close().await });
+    let eps = eps?;
+    let policy = match &args.checkpoint {
+        Some(d) => format!("checkpoint {}", d.display()),
+        None => "random".into(),
+    };
+    let s = EvalSummary::of(policy, &eps);
+    if args.json {
+        println!("{}", json(&s)?);
+    } else {
+        println!("policy            {}", s.policy);
+        if let segdoom_actor::env::EnvConfig::Doom(d) = &loaded.portable.actor.env {
+            let wad = d.game.wad.as_ref().map_or("vizdoom's multi_deathmatch.wad".into(), |w| w.display().to_string());
+            println!("map               {wad} {}", d.game.map);
+        }
+        println!("episodes          {}", s.episodes);
+        println!("frags / episode   {:.2} ± {:.2} (standard error)", s.frags_mean, s.frags_stderr);
+        println!("deaths / episode  {:.2}", s.deaths_mean);
+        println!("damage / episode  {:.1}", s.damage_mean);
+        println!("return / episode  {:.2}", s.return_mean);
+        println!("shotgun share     {:.1} %", 100.0 * s.shotgun_share);
+        if let Some(m) = s.online_miou {
+            println!("online mIoU       {:.3} (served masks against the ground truth)", m);
+        }
+    }
+    Ok(())
+}
+
+/// `segdoom eval --bots-only`: the bot-only baseline on the config's game.
+fn run_bots(args: &EvalRequest) -> Result<()> {
+    let mut wad = Ok(());
+    let loaded = args.run.load(Source::Preset(DEFAULT_PRESET.into()), Maps::Needed, |c| {
+        if let Some(n) = args.envs {
+            c.actor.envs = n;
+        }
+        wad = args.wad.apply(c);
+    })?;
+    wad?;
+    let segdoom_actor::env::EnvConfig::Doom(d) = &loaded.config.actor.env else {
+        return Err(Error::Run(format!(
+            "--bots-only plays ViZDoom and the config plays {:?}: choose a ViZDoom preset or config",
+            loaded.config.run
+        )));
+    };
+    let (trigger, shutdown) = Shutdown::new();
+    let runtime = runtime()?;
+    runtime.block_on(async { trigger_on_signals(trigger) });
+    let job = BotsJob {
+        game: d.game.clone(),
+        envs: loaded.config.actor.envs,
+        episodes: args.episodes,
+        seed: args.seed,
+        out: args.out.as_deref(),
+        progress: !args.json,
+    };
+    let eps = evaluate_bots(&job, &shutdown)?;
+    let s = BotsSummary::of(&eps);
+    if args.json {
+        println!("{}", json(&s)?);
+        return Ok(());
+    }
+    if let segdoom_actor::env::EnvConfig::Doom(d) = &loaded.portable.actor.env {
+        let wad = d.game.wad.as_ref().map_or("vizdoom's multi_deathmatch.wad".into(), |w| w.display().to_string());
+        println!("map               {wad} {}", d.game.map);
+    }
+    println!("policy            {BOTS} ZCajun bots, best bot's frags", BOTS = segdoom_actor::bots::BOTS);
+    println!("episodes          {}", s.episodes);
+    println!("frags / episode   {:.2} ± {:.2} (standard error)", s.frags_mean, s.frags_stderr);
+    println!("best episode      {}", s.frags_max);
+    let per_bot = s.bot_frags_mean.iter().map(|f| format!("{f:.2}")).collect::<Vec<_>>().join(" ");
+    println!("each bot's mean   {per_bot}");
+    println!("observer          {} frags, {} deaths (the protocol wants 0 and 0)", s.observer_frags, s.observer_deaths);
+    Ok(())
 }

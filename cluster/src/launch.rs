@@ -24,7 +24,8 @@ use segdoom_learner::service::{LEARNER_ID, default_run_dir};
 use segdoom_proto::v1::ComponentStats;
 use zenoh::Wait;
 
-use crate::config::Loaded;
+use crate::args::{RunArgs, WadArgs};
+use crate::config::{Loaded, Maps};
 use crate::eval::{EvalJob, evaluate};
 use crate::{Error, Result};
 
@@ -40,6 +41,9 @@ pub struct TrainJob {
     /// The launcher's own bus flags: where its router listens (default: a
     /// free loopback port) and any router it connects to.
     pub bus: BusArgs,
+    /// The segdoom binary the roles run as (`segdoom learner|actor ...`):
+    /// the running one for `segdoom train`, the built one in tests.
+    pub exe: PathBuf,
 }
 
 /// The learner's last stats, as the launcher saw them.
@@ -64,8 +68,7 @@ struct Role {
 }
 
 impl Role {
-    fn spawn(name: &str, args: &[String], bar: &ProgressBar) -> Result<Self> {
-        let exe = std::env::current_exe().map_err(|source| Error::Io { what: "the segdoom binary".into(), source })?;
+    fn spawn(exe: &Path, name: &str, args: &[String], bar: &ProgressBar) -> Result<Self> {
         let format = segdoom_common::telemetry::format();
         let mut child = Command::new(exe)
             .args(args)
@@ -136,6 +139,7 @@ impl Role {
 /// will not start next time either); one that ran longer is restarted after
 /// 1 s, however often.
 struct ActorSlot {
+    exe: PathBuf,
     name: String,
     args: Vec<String>,
     role: Option<Role>,
@@ -153,9 +157,10 @@ const QUICK_DEATH: Duration = Duration::from_secs(20);
 const MAX_QUICK_DEATHS: u32 = 3;
 
 impl ActorSlot {
-    fn start(name: String, args: Vec<String>, bar: &ProgressBar) -> Result<Self> {
-        let role = Role::spawn(&name, &args, bar)?;
+    fn start(exe: &Path, name: String, args: Vec<String>, bar: &ProgressBar) -> Result<Self> {
+        let role = Role::spawn(exe, &name, &args, bar)?;
         Ok(Self {
+            exe: exe.to_path_buf(),
             name,
             args,
             role: Some(role),
@@ -190,7 +195,7 @@ impl ActorSlot {
         }
         if self.restart_at.is_some_and(|t| Instant::now() >= t) {
             self.restart_at = None;
-            match Role::spawn(&self.name, &self.args, bar) {
+            match Role::spawn(&self.exe, &self.name, &self.args, bar) {
                 Ok(role) => {
                     self.role = Some(role);
                     self.started = Instant::now();
@@ -222,7 +227,7 @@ fn random_baseline(job: &Loaded, run_dir: &Path, session: &zenoh::Session, shutd
     let _ = std::fs::remove_file(&path);
     tracing::info!(episodes = config.train.baseline_episodes, "playing the random-policy baseline first");
     let mut actor = config.actor.clone();
-    actor.policy = segdoom_actor::acting::PolicyKind::Random;
+    actor.policy = segdoom_inference::PolicyKind::Random;
     actor.seed = actor.seed.wrapping_add(1_000_000);
     let eval = EvalJob {
         actor,
@@ -370,14 +375,14 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
     if job.resume {
         learner_args.push("--resume".into());
     }
-    let mut learner = Role::spawn("learner", &learner_args, &bar)?;
+    let mut learner = Role::spawn(&job.exe, "learner", &learner_args, &bar)?;
     let mut actors = Vec::new();
     for i in 0..config.train.actors {
         let name = format!("actor-{i}");
         let mut args: Vec<String> = vec!["actor".into()];
         args.extend(common.iter().cloned());
         args.extend(["--id".into(), name.clone()]);
-        match ActorSlot::start(name, args, &bar) {
+        match ActorSlot::start(&job.exe, name, args, &bar) {
             Ok(a) => actors.push(a),
             Err(e) => {
                 learner.ask_to_stop();
@@ -476,6 +481,49 @@ pub fn train(job: TrainJob) -> Result<TrainReport> {
         }
     }
     Ok(report)
+}
+
+/// `segdoom train`'s flags, over the run config.
+#[derive(Debug, Clone, Default)]
+pub struct TrainFlags {
+    /// Where checkpoints, metrics and logs go [default: `runs/<run>`].
+    pub run_dir: Option<PathBuf>,
+    /// Continue from the run directory's checkpoint.
+    pub resume: bool,
+    /// Stop after this many environment steps [default: the config's].
+    pub total_steps: Option<u64>,
+    /// Actor processes [default: the config's `train.actors`].
+    pub actors: Option<u32>,
+}
+
+/// `segdoom train`: loads the run config (`flags` and `wad` over it; a
+/// resumed run's own config by default), trains with `exe` as the roles'
+/// binary, and logs where the results are.
+pub fn main(run: &RunArgs, flags: &TrainFlags, wad: &WadArgs, exe: PathBuf) -> Result<TrainReport> {
+    let mut wad_set = Ok(());
+    let loaded = run.load(run.resume_source(flags.run_dir.as_deref(), flags.resume), Maps::Needed, |c| {
+        if let Some(n) = flags.actors {
+            c.train.actors = n;
+        }
+        if let Some(n) = flags.total_steps {
+            c.learner.ppo.total_steps = n;
+        }
+        wad_set = wad.apply(c);
+    })?;
+    wad_set?;
+    // The launcher's router takes the command line's bus flags only: the
+    // run config's [bus] is how roles reach a cluster's router.
+    let job = TrainJob { loaded, run_dir: flags.run_dir.clone(), resume: flags.resume, bus: run.bus.clone(), exe };
+    let r = train(job)?;
+    tracing::info!(
+        steps = r.steps,
+        updates = r.updates,
+        ep_rew_mean = r.ep_rew_mean.map_or("-".into(), |x| format!("{x:.2}")),
+        metrics = %r.run_dir.join("metrics.csv").display(),
+        checkpoint = %segdoom_learner::checkpoint::dir(&r.run_dir).display(),
+        "training stopped"
+    );
+    Ok(r)
 }
 
 #[cfg(test)]

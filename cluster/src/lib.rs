@@ -7,10 +7,14 @@
 //!   (paths through `maps:`, validation once).
 //! - [`args`]: the `--config/--preset/--run/--maps-dir` and bus flags every
 //!   role, `train` and `eval` take.
-//! - [`role`]: resolving a role from the run (ids, seeds, rollouts) and
-//!   running it.
+//! - [`role`]: resolving a role from the run and its flags (ids, seeds,
+//!   rollouts, the segmentation service's and the recorder's settings) and
+//!   running any of them with one [`role::run`].
+//! - [`process`]: a resolved role as a process of its own (runtime, bus,
+//!   signals, its summary at the end).
 //! - [`launch`]: the local launcher: the roles as child processes on loopback.
-//! - [`eval`]: playing episodes with a checkpoint or a random policy.
+//! - [`eval`]: playing episodes with a checkpoint, a random policy or the
+//!   built-in bots, and `segdoom eval` around it.
 //! - [`status`]: the live roles of a run and their stats; waiting for roles.
 //! - [`router`]: the zenoh router role.
 //! - [`certs`]: `segdoom certs`, a CA and one certificate per role for `--tls`.
@@ -23,8 +27,10 @@ pub mod args;
 pub mod certs;
 pub mod config;
 pub mod eval;
+pub mod import;
 pub mod launch;
 pub mod plot;
+pub mod process;
 pub mod progress;
 pub mod role;
 pub mod router;
@@ -48,6 +54,9 @@ pub enum Error {
     /// The network failed.
     #[error(transparent)]
     Policy(#[from] segdoom_policy::Error),
+    /// The segmentation model or service failed.
+    #[error(transparent)]
+    Segmenter(#[from] segdoom_segmenter::Error),
     /// A file or process failed.
     #[error("{what}: {source}")]
     Io {

@@ -31,3 +31,13 @@ pub async fn run(bus: &BusArgs, mut shutdown: Shutdown) -> Result<()> {
     tracing::info!("router stopped");
     Ok(())
 }
+
+/// `segdoom router`: routes until Ctrl-C/SIGTERM (or, with
+/// `stop_on_stdin_eof`, the end of standard input).
+pub fn main(bus: &BusArgs, stop_on_stdin_eof: bool) -> Result<()> {
+    crate::process::runtime()?.block_on(async {
+        let (trigger, shutdown) = Shutdown::new();
+        segdoom_common::shutdown::stop_signals(trigger, stop_on_stdin_eof);
+        run(bus, shutdown).await
+    })
+}

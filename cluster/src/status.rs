@@ -172,3 +172,21 @@ pub fn wait_for(bus: &BusArgs, run: &RunId, wait: &[ComponentKind], timeout: Dur
         std::thread::sleep(Duration::from_millis(300));
     }
 }
+
+/// `segdoom status`: waits as [`wait_for`] does (`timeout` in seconds,
+/// checked) and prints the run as a table, or as JSON.
+pub fn show(bus: &BusArgs, run: &str, wait: &[ComponentKind], timeout: f64, json: bool) -> Result<()> {
+    let run = RunId::new(run.to_string())?;
+    if !(timeout > 0.0 && timeout <= 86_400.0) {
+        return Err(Error::Run(format!("--timeout {timeout}: give a number of seconds from 0 to 86400")));
+    }
+    let status = wait_for(bus, &run, wait, Duration::from_secs_f64(timeout))?;
+    if json {
+        let text = serde_json::to_string_pretty(&status)
+            .map_err(|e| Error::Run(format!("cannot write the status as JSON: {e}")))?;
+        println!("{text}");
+    } else {
+        print!("{}", status.table());
+    }
+    Ok(())
+}

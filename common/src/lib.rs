@@ -3,7 +3,11 @@
 //!
 //! # Layout
 //! - [`alloc`]: keeping libtorch's large temporaries on the heap.
+//! - [`ask`]: asking a queryable service until it answers (attempts,
+//!   timeouts, answers that say "ask again").
 //! - [`batches`]: minibatches that batch norm can train on.
+//! - [`batching`]: one dynamic-batching queryable (count, byte and wait
+//!   bounds, refusals, deadlines), used by every batching service.
 //! - [`bus`]: [`bus::BusArgs`], the `--mode/--connect/--listen/--tls/...`
 //!   flags flattened into every service, and opening a zenoh session from
 //!   them (loopback only, no multicast, unless told otherwise).
@@ -23,7 +27,9 @@
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod alloc;
+pub mod ask;
 pub mod batches;
+pub mod batching;
 pub mod bus;
 pub mod classes;
 pub mod config;

@@ -18,6 +18,8 @@
 //! - [`video`]: RGB and mask side by side as an animated GIF.
 //! - [`export`]: segmentation datasets as Pascal VOC directories or `.npz`
 //!   files, for tools that do not read MCAP.
+//! - [`jobs`]: the `segdoom replay` jobs (publish, stats, heatmap, video,
+//!   dataset), one function each.
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
@@ -26,6 +28,7 @@ use std::path::PathBuf;
 
 pub mod export;
 pub mod heatmap;
+pub mod jobs;
 pub mod palette;
 pub mod read;
 pub mod recorder;
@@ -75,6 +78,12 @@ pub enum Error {
     /// The bus failed.
     #[error("bus: {0}")]
     Bus(String),
+    /// Ids or the bus settings.
+    #[error(transparent)]
+    Common(#[from] segdoom_common::Error),
+    /// A job that cannot run as asked, said as what to do.
+    #[error("{0}")]
+    Job(String),
 }
 
 /// Results of this crate.

@@ -2,7 +2,13 @@
 //! rollout buffer, weight broadcast, checkpoints and metrics.
 //!
 //! # Layout
-//! - [`service`]: the learner process on the bus (sync mode).
+//! - [`service`]: the learner process on the bus (sync and async mode):
+//!   subscriptions, the update loop, stats, timeouts.
+//! - `intake` (crate-private): rollout chunks checked and kept per actor
+//!   environment stream, what was refused or dropped counted by reason, and
+//!   the update on what was kept.
+//! - [`config`]: the learner's settings ([`config::LearnerConfig`]) and what
+//!   one learner runs ([`config::Job`]).
 //! - [`buffer`]: rollouts kept in their wire encoding, decoded per minibatch
 //!   (recurrent: LSTM states per sample, rebuilt by replaying the behaviour
 //!   weights, and sb3-contrib's padded sequence minibatches).
@@ -11,13 +17,18 @@
 //!   recurrent policy); [`update`]: the epochs.
 //! - [`checkpoint`], [`metrics`] (CSV and TensorBoard; Adam and the event
 //!   writer come from `segdoom-torchkit`).
+//! - [`import`]: Stable-Baselines3 PPO agents with the thesis network read
+//!   (embedded torch, `weights_only`) into a policy and a checkpoint.
 
 // Tests may panic on failure; library code may not.
 #![cfg_attr(test, allow(clippy::unwrap_used, clippy::expect_used))]
 
 pub mod buffer;
 pub mod checkpoint;
+pub mod config;
 pub mod gae;
+pub mod import;
+mod intake;
 pub mod metrics;
 pub mod ppo;
 pub mod service;

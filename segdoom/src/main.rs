@@ -4,6 +4,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 mod codec_cmd;
@@ -172,7 +173,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Report(args) => report_cmd::report(args),
         Command::Bench(BenchCommand::Actor(args)) => bench::actor::actor(args),
         Command::Bench(BenchCommand::Learner(args)) => bench::learner::learner(args),
-        Command::Bench(BenchCommand::Train(args)) => bench::train::train(args),
+        Command::Bench(BenchCommand::Train(args)) => {
+            bench::train::train(args, &std::env::current_exe().context("the segdoom binary")?)
+        }
         Command::Bench(BenchCommand::Recorder(args)) => bench::recorder::recorder(args),
         Command::Bench(BenchCommand::Segmenter(args)) => bench::segmenter::segmenter(args),
     }

@@ -2,29 +2,11 @@
 //! `segdoom router`, and `segdoom status` to see them.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
-use anyhow::Context;
 use segdoom_cluster::args::RunArgs;
-use segdoom_cluster::config::{Maps, Source};
-use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
-use segdoom_common::shutdown::Shutdown;
-use segdoom_common::tls::Role;
-
-/// How long a role keeps trying to reach its router before it gives up.
-pub const BUS_PATIENCE: Duration = Duration::from_secs(60);
-
-/// A runtime for one role: two workers (zenoh's I/O), the role's own work
-/// runs on a blocking thread.
-pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("cannot start the async runtime")
-}
-
-use segdoom_common::shutdown::stop_signals;
+use segdoom_cluster::process::{self, Process};
+use segdoom_cluster::role::{self, ActorFlags, LearnerFlags};
+use segdoom_common::keys::ComponentKind;
 
 /// `segdoom actor` arguments.
 #[derive(Debug, clap::Args)]
@@ -53,45 +35,9 @@ pub struct ActorArgs {
 
 /// Runs the actor until `--steps` or Ctrl-C/SIGTERM.
 pub fn actor(args: ActorArgs) -> anyhow::Result<()> {
-    // Without a config: every default (4 deathmatches on vizdoom's bundled map).
-    let loaded = args.run.load(Source::Defaults, Maps::Needed, |c| {
-        if let Some(n) = args.envs {
-            c.actor.envs = n;
-        }
-        if let Some(s) = args.seed {
-            c.actor.seed = s;
-        }
-    })?;
-    let id = match args.id.clone().or_else(|| loaded.config.actor.id.clone()) {
-        Some(id) => ComponentId::new(id)?,
-        None => keys::default_actor_id()?,
-    };
-    let config = segdoom_cluster::role::actor(&loaded.config, &id);
-    let bus = args.run.bus(&loaded.config).as_role(Role::Actor);
-    let runtime = runtime()?;
-    let report = runtime.block_on(async {
-        let session = bus.open_patiently(BUS_PATIENCE).await?;
-        let (trigger, shutdown) = Shutdown::new();
-        stop_signals(trigger, args.stop_on_stdin_eof);
-        let steps = args.steps;
-        let (report, session) = tokio::task::spawn_blocking(move || {
-            (segdoom_cluster::role::run_actor(&config, &session, steps, &shutdown), session)
-        })
-        .await
-        .context("the actor thread panicked")?;
-        let _ = session.close().await;
-        anyhow::Ok(report?)
-    })?;
-    tracing::info!(
-        steps = report.steps,
-        seconds = format!("{:.1}", report.seconds),
-        steps_per_second = format!("{:.0}", report.steps_per_second()),
-        bytes_per_step = format!("{:.0}", report.rollout_bytes as f64 / report.steps.max(1) as f64),
-        restarts = report.restarts,
-        weights_rejected = report.weights_rejected,
-        "done"
-    );
-    Ok(())
+    let flags = ActorFlags { id: args.id, envs: args.envs, seed: args.seed, steps: args.steps };
+    let process = Process { stop_on_stdin_eof: args.stop_on_stdin_eof, json: false };
+    Ok(process::main(role::resolve_actor(&args.run, &flags)?, process)?)
 }
 
 /// Where a training run's files go, shared by `learner` and `train`.
@@ -120,61 +66,11 @@ pub struct LearnerArgs {
     stop_on_stdin_eof: bool,
 }
 
-/// How often a standalone learner logs its progress.
-const PROGRESS_EVERY: Duration = Duration::from_secs(30);
-
 /// Runs the learner until `total_steps` or Ctrl-C/SIGTERM; leaves a checkpoint.
 pub fn learner(args: LearnerArgs) -> anyhow::Result<()> {
-    let loaded =
-        args.run.load(args.run.resume_source(args.dir.run_dir.as_deref(), args.dir.resume), Maps::NotNeeded, |c| {
-            if let Some(n) = args.dir.total_steps {
-                c.learner.ppo.total_steps = n;
-            }
-        })?;
-    let run = RunId::new(loaded.config.run.clone())?;
-    let run_dir = args.dir.run_dir.clone().unwrap_or_else(|| segdoom_learner::service::default_run_dir(&run));
-    let toml = segdoom_cluster::launch::prepare_run_dir(&loaded, &run_dir, args.dir.resume)?;
-    let role = segdoom_cluster::role::learner(&loaded.config, toml, run_dir.clone(), args.dir.resume)?;
-    let mut bus = args.run.bus(&loaded.config).as_role(Role::Learner);
-    // zenoh drops what is far beyond the learner's limit before it fills
-    // memory; up to twice the limit arrives, to be refused and counted.
-    bus.max_message_bytes = Some((loaded.config.learner.max_message_mib as usize) << 21);
-    let runtime = runtime()?;
-    let progress = runtime.block_on(async {
-        let session = bus.open_patiently(BUS_PATIENCE).await?;
-        let (trigger, shutdown) = Shutdown::new();
-        stop_signals(trigger, args.stop_on_stdin_eof);
-        tracing::info!(run = %role.run, dir = %role.run_dir.display(), total_steps = role.config.ppo.total_steps, "learner starting");
-        let (progress, session) = tokio::task::spawn_blocking(move || {
-            // `docker compose logs -f learner` has no terminal: plain lines
-            // with what a bar would show, and samples/s between them.
-            let mut lines = segdoom_cluster::progress::Lines::new(PROGRESS_EVERY);
-            let total = role.config.ppo.total_steps;
-            let p = segdoom_cluster::role::run_learner(&role, &session, &shutdown, &mut |p| {
-                lines.sample(&segdoom_cluster::progress::Sample {
-                    steps: p.steps,
-                    total,
-                    updates: p.updates,
-                    version: p.version,
-                    ep_rew_mean: p.ep_rew_mean,
-                    frags: None,
-                });
-            });
-            (p, session)
-        })
-        .await
-        .context("the learner thread panicked")?;
-        let _ = session.close().await;
-        anyhow::Ok(progress?)
-    })?;
-    tracing::info!(
-        steps = progress.steps,
-        updates = progress.updates,
-        ep_rew_mean = progress.ep_rew_mean.map_or("-".into(), |r| format!("{r:.2}")),
-        metrics = %run_dir.join("metrics.csv").display(),
-        "training stopped"
-    );
-    Ok(())
+    let flags = LearnerFlags { run_dir: args.dir.run_dir, resume: args.dir.resume, total_steps: args.dir.total_steps };
+    let process = Process { stop_on_stdin_eof: args.stop_on_stdin_eof, json: false };
+    Ok(process::main(role::resolve_learner(&args.run, &flags)?, process)?)
 }
 
 /// `segdoom router` arguments.
@@ -189,12 +85,7 @@ pub struct RouterArgs {
 
 /// Routes until Ctrl-C/SIGTERM.
 pub fn router(args: RouterArgs) -> anyhow::Result<()> {
-    runtime()?.block_on(async {
-        let (trigger, shutdown) = Shutdown::new();
-        stop_signals(trigger, args.stop_on_stdin_eof);
-        segdoom_cluster::router::run(&args.bus, shutdown).await
-    })?;
-    Ok(())
+    Ok(segdoom_cluster::router::main(&args.bus, args.stop_on_stdin_eof)?)
 }
 
 /// `segdoom status` arguments.
@@ -219,15 +110,5 @@ pub struct StatusArgs {
 
 /// Prints the live roles of a run.
 pub fn status(args: StatusArgs) -> anyhow::Result<()> {
-    let run = RunId::new(args.run.clone())?;
-    if !(args.timeout > 0.0 && args.timeout <= 86_400.0) {
-        anyhow::bail!("--timeout {}: give a number of seconds from 0 to 86400", args.timeout);
-    }
-    let status = segdoom_cluster::status::wait_for(&args.bus, &run, &args.wait, Duration::from_secs_f64(args.timeout))?;
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&status)?);
-    } else {
-        print!("{}", status.table());
-    }
-    Ok(())
+    Ok(segdoom_cluster::status::show(&args.bus, &args.run, &args.wait, args.timeout, args.json)?)
 }

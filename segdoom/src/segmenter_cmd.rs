@@ -2,22 +2,14 @@
 //! (per-class IoU, the thesis' table), and serve batched masks to actors.
 
 use std::path::PathBuf;
-use std::time::Duration;
 
-use anyhow::{Context, bail};
-use indicatif::{ProgressBar, ProgressStyle};
+use anyhow::bail;
 use segdoom_bench::DeviceArgs;
 use segdoom_cluster::args::RunArgs;
-use segdoom_cluster::config::{Maps, Source};
-use segdoom_common::keys::{ComponentId, RunId};
-use segdoom_common::shutdown::{Shutdown, trigger_on_signals};
-use segdoom_segmenter::data::Dataset;
-use segdoom_segmenter::eval::{IouRow, confusion, table};
-use segdoom_segmenter::model::{Backbone, ModelSpec, Segmenter};
-use segdoom_segmenter::serve::{
-    DEFAULT_QUEUE_MIB, DEFAULT_REQUEST_TIMEOUT, Limits, MAX_REQUEST_BYTES, ServeConfig, serve_with,
-};
-use segdoom_segmenter::train::{TrainOptions, train};
+use segdoom_cluster::process::{self, Process};
+use segdoom_cluster::role::{self, SegmenterFlags};
+use segdoom_segmenter::jobs::{self, EvalJob, Split, TrainJob};
+use segdoom_segmenter::model::{Backbone, Segmenter};
 
 /// `segdoom segmenter` jobs.
 #[derive(Debug, clap::Subcommand)]
@@ -59,13 +51,12 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    /// Loads `--model`, else `fallback` (the run config's), in bfloat16 with
-    /// `--bf16` or `bf16`.
-    fn load(&self, fallback: Option<&std::path::Path>, bf16: bool) -> anyhow::Result<Segmenter> {
-        let Some(given) = self.model.as_deref().or(fallback) else {
+    /// Loads `--model` on `--device`, in bfloat16 with `--bf16`.
+    fn load(&self) -> anyhow::Result<Segmenter> {
+        let Some(given) = self.model.as_deref() else {
             bail!("say which model: --model FILE|DIR (or `model` in the run config's [segmenter])");
         };
-        crate::train_cmd::load_segmenter(given, self.backbone, self.device.apply()?, self.bf16 || bf16)
+        Ok(jobs::load(given, self.backbone, self.device.apply()?, self.bf16)?)
     }
 }
 
@@ -144,33 +135,6 @@ fn parse_size(s: &str) -> Result<[u32; 2], String> {
     }
 }
 
-fn open_data(paths: &[PathBuf]) -> anyhow::Result<Dataset> {
-    let data = Dataset::open(paths)?;
-    tracing::info!(
-        frames = data.len(),
-        episodes = data.episodes(),
-        size = format!("{}x{}", data.width, data.height),
-        encoded_mb = format!("{:.1}", data.encoded_bytes() as f64 / 1e6),
-        "dataset"
-    );
-    Ok(data)
-}
-
-fn bar(len: u64, template: &str) -> ProgressBar {
-    let bar = ProgressBar::new(len);
-    bar.set_style(
-        ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "),
-    );
-    bar
-}
-
-fn signals() -> anyhow::Result<(tokio::runtime::Runtime, Shutdown)> {
-    let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    let (trigger, shutdown) = Shutdown::new();
-    runtime.block_on(async { trigger_on_signals(trigger) });
-    Ok((runtime, shutdown))
-}
-
 /// Runs `segdoom segmenter ...`.
 pub fn segmenter(command: SegmenterCommand) -> anyhow::Result<()> {
     match command {
@@ -181,14 +145,14 @@ pub fn segmenter(command: SegmenterCommand) -> anyhow::Result<()> {
 }
 
 fn train_cmd(a: TrainArgs) -> anyhow::Result<()> {
-    let device = a.device.apply()?;
-    let data = open_data(&a.data)?;
-    let options = TrainOptions {
-        spec: ModelSpec {
-            input: a.input,
-            head_channels: a.head_channels.unwrap_or(a.backbone.default_head_channels()),
-            ..ModelSpec::new(a.backbone)
-        },
+    let job = TrainJob {
+        device: a.device.apply()?,
+        data: a.data,
+        out: a.out,
+        resume: a.resume,
+        backbone: a.backbone,
+        input: a.input,
+        head_channels: a.head_channels,
         epochs: a.epochs,
         batch: a.batch,
         lr: a.lr,
@@ -196,42 +160,11 @@ fn train_cmd(a: TrainArgs) -> anyhow::Result<()> {
         val_fraction: a.val_fraction,
         seed: a.seed,
         max_minutes: a.max_minutes,
-        init: a.init.clone(),
+        init: a.init,
         replace_head: a.replace_head,
+        json: a.json,
     };
-    let (_runtime, shutdown) = signals()?;
-    let progress =
-        if a.json { ProgressBar::hidden() } else { bar(0, "{elapsed_precise} [{bar:30}] {pos}/{len} steps {msg}") };
-    let mut last_miou = None;
-    let report = train(&data, &a.out, &options, a.resume, device, &shutdown, &mut |p| {
-        progress.set_length(p.total_steps);
-        progress.set_position(p.step);
-        if p.val_miou.is_some() {
-            last_miou = p.val_miou;
-        }
-        let miou = last_miou.map_or(String::new(), |m| format!(", held-out mIoU {m:.3}"));
-        progress.set_message(format!("epoch {} loss {:.4} lr {:.1e}{miou}", p.epoch, p.loss, p.lr));
-    })?;
-    progress.finish_and_clear();
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-        return Ok(());
-    }
-    println!(
-        "{} steps, {} epochs, {:.0} s, {:.1} training frames/s ({} train / {} held-out frames){}",
-        report.steps,
-        report.epochs,
-        report.seconds,
-        report.frames_per_second,
-        report.frames.0,
-        report.frames.1,
-        if report.stopped_early { "; stopped early, --resume continues" } else { "" }
-    );
-    if let Some(v) = &report.val {
-        print!("{}", table(&[v.clone(), IouRow::thesis_map1()]));
-    }
-    println!("model: {}", a.out.join("model.safetensors").display());
-    Ok(())
+    Ok(jobs::run_train(&job)?)
 }
 
 /// `segdoom segmenter eval` arguments.
@@ -264,36 +197,17 @@ pub struct EvalArgs {
 }
 
 fn eval_cmd(a: EvalArgs) -> anyhow::Result<()> {
-    let model = a.model.load(None, false)?;
-    let data = open_data(&a.data)?;
-    let indices: Vec<usize> = match a.split.as_str() {
-        "all" => (0..data.len()).collect(),
-        side => {
-            let (train, val) = data.split(a.val_fraction, a.seed);
-            if side == "val" { val } else { train }
-        }
+    let model = a.model.load()?;
+    let job = EvalJob {
+        data: a.data,
+        split: Split::parse(&a.split)?,
+        val_fraction: a.val_fraction,
+        seed: a.seed,
+        batch: a.batch,
+        name: a.name,
+        json: a.json,
     };
-    if indices.is_empty() {
-        bail!("no frames on the {} side of the split", a.split);
-    }
-    let progress = if a.json {
-        ProgressBar::hidden()
-    } else {
-        bar(indices.len() as u64, "{elapsed_precise} [{bar:30}] {pos}/{len} frames")
-    };
-    let c = confusion(&model, &data, &indices, a.batch, &mut |n| progress.set_position(n as u64))?;
-    progress.finish_and_clear();
-    let name = a
-        .name
-        .clone()
-        .unwrap_or_else(|| a.data[0].file_stem().map_or_else(|| "data".into(), |s| s.to_string_lossy().into_owned()));
-    let row = IouRow::new(&name, indices.len(), &c);
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&row)?);
-    } else {
-        print!("{}", table(&[row, IouRow::thesis_map1()]));
-    }
-    Ok(())
+    Ok(jobs::run_eval(&model, &job)?)
 }
 
 /// `segdoom segmenter serve` arguments.
@@ -339,59 +253,19 @@ pub struct ServeArgs {
 }
 
 fn serve_cmd(a: ServeArgs) -> anyhow::Result<()> {
-    let loaded = a.run.load(Source::Defaults, Maps::NotNeeded, |_| {})?;
-    let section = &loaded.config.segmenter;
-    let max_wait_ms = a.max_wait_ms.or(section.max_wait_ms).unwrap_or(5.0);
-    if !(0.0..=10_000.0).contains(&max_wait_ms) {
-        bail!("--max-wait-ms {max_wait_ms}: use 0 to 10000");
-    }
-    let model = a.model.load(section.model.as_deref(), section.bf16)?;
-    let config = ServeConfig {
-        run: RunId::new(loaded.config.run.clone())?,
-        id: ComponentId::new(a.id.clone())?,
-        max_batch: a.max_batch.or(section.max_batch).unwrap_or(32).max(1),
-        max_wait: Duration::from_secs_f64(max_wait_ms / 1e3),
+    let flags = SegmenterFlags {
+        device: a.model.device.apply()?,
+        model: a.model.model,
+        backbone: a.model.backbone,
+        bf16: a.model.bf16,
+        id: a.id,
+        max_batch: a.max_batch,
+        max_wait_ms: a.max_wait_ms,
+        queue_mib: a.queue_mib,
+        request_timeout_ms: a.request_timeout_ms,
         stats_interval_s: a.stats_interval_s,
         max_requests: a.max_requests,
     };
-    let limits = Limits {
-        queue_bytes: (a.queue_mib.or(section.queue_mib).unwrap_or(DEFAULT_QUEUE_MIB) as usize) << 20,
-        request_timeout: a
-            .request_timeout_ms
-            .or(section.request_timeout_ms)
-            .map_or(DEFAULT_REQUEST_TIMEOUT, Duration::from_millis),
-    };
-    if limits.request_timeout <= config.max_wait {
-        tracing::warn!(
-            request_timeout_ms = limits.request_timeout.as_millis() as u64,
-            max_wait_ms,
-            "requests time out before a batch stops waiting for more: most will be answered \"deadline passed\""
-        );
-    }
-    let (runtime, shutdown) = signals()?;
-    let _guard = runtime.enter();
-    let mut bus = a.run.bus(&loaded.config).as_role(segdoom_common::tls::Role::Segmenter);
-    // zenoh drops what is larger than any request worth decoding before it
-    // fills memory (its default takes up to 1 GiB).
-    bus.max_message_bytes = Some(MAX_REQUEST_BYTES);
-    let session = runtime.block_on(bus.open_patiently(crate::roles_cmd::BUS_PATIENCE)).context("the bus")?;
-    let report = serve_with(&session, &model, &config, &limits, &shutdown);
-    let _ = runtime.block_on(async { session.close().await });
-    let report = report?;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        tracing::info!(
-            requests = report.requests,
-            frames = report.frames,
-            errors = report.errors,
-            rejected_queue_full = report.rejected_queue_full,
-            expired = report.expired,
-            mean_batch = format!("{:.1}", report.mean_batch),
-            p50_ms = format!("{:.1}", report.latency_ms.p50),
-            p99_ms = format!("{:.1}", report.latency_ms.p99),
-            "segmentation service stopped"
-        );
-    }
-    Ok(())
+    let process = Process { stop_on_stdin_eof: false, json: a.json };
+    Ok(process::main(role::resolve_segmenter(&a.run, &flags)?, process)?)
 }

@@ -11,6 +11,8 @@
 //! - [`train`]: the thesis recipe (Adam 1e-4 decaying to 1e-5, batch 32,
 //!   cross-entropy), checkpoints per epoch, resumable.
 //! - [`eval`]: per-class IoU and mIoU, the thesis' table.
+//! - [`jobs`]: the `segmenter train|eval` commands' jobs, and loading a
+//!   model as they name it.
 //! - [`serve`]: the `segdoom/<run>/segment` queryable with dynamic batching.
 
 // Tests may panic on failure; library code may not.
@@ -20,6 +22,7 @@ use std::path::Path;
 
 pub mod data;
 pub mod eval;
+pub mod jobs;
 pub mod model;
 pub mod serve;
 pub mod train;

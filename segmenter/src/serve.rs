@@ -32,20 +32,17 @@
 //! being computed, plus what zenoh reassembles (`segdoom segmenter serve`
 //! caps a message at [`MAX_REQUEST_BYTES`]).
 
-use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::RecvTimeoutError;
 use std::time::{Duration, Instant};
 
 use prost::Message;
 use serde::Serialize;
 use tch::{Kind, Tensor};
-use zenoh::Wait;
+use zenoh::bytes::ZBytes;
 
 use segdoom_codec::{MaskCodec, MaskShape, encode_mask};
+use segdoom_common::batching;
 use segdoom_common::keys::{self, ComponentId, ComponentKind, RunId};
 use segdoom_common::presence::Presence;
-use segdoom_common::queue::{ByteReceiver, byte_queue};
 use segdoom_common::shutdown::Shutdown;
 use segdoom_proto::v1::{ComponentStats, EncodedFrame, Percentiles, SegmentReply, SegmentRequest};
 
@@ -78,9 +75,6 @@ pub const DEFAULT_QUEUE_MIB: u32 = 256;
 /// The default request deadline: below the 5 s an actor waits for a reply
 /// by default (`segment_timeout_s`), so it hears why instead of timing out.
 pub const DEFAULT_REQUEST_TIMEOUT: Duration = Duration::from_secs(4);
-/// Refused requests (without their payloads) waiting for their error reply
-/// at most; beyond, a refused query ends without one.
-const REFUSALS_WAITING: usize = 4096;
 /// The error of a request refused for want of queue room.
 pub const QUEUE_FULL: &str = "segmenter overloaded: queue full";
 /// The error of a request that waited past its deadline.
@@ -123,20 +117,14 @@ impl Default for Limits {
 /// Decoded frames: `(height, width, rgb bytes)` each.
 pub type Frames = Vec<(u32, u32, Vec<u8>)>;
 
-/// A request as the callback queued it.
-struct Queued {
-    query: zenoh::query::Query,
-    received: Instant,
-}
-
 /// A decoded request waiting for its batch.
-struct Pending {
-    query: zenoh::query::Query,
+struct Request {
     actor_id: String,
     request_id: u64,
     frames: Frames,
-    received: Instant,
 }
+
+type Pending = batching::Pending<Request>;
 
 /// What the service did.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -243,14 +231,9 @@ fn decode_request_from(buf: impl prost::bytes::Buf) -> std::result::Result<(Segm
     Ok((req, frames))
 }
 
-fn reply(query: &zenoh::query::Query, message: &SegmentReply) {
-    if let Err(e) = query.reply(query.key_expr().clone(), message.encode_to_vec()).wait() {
-        tracing::warn!("cannot reply to a segment request: {e}");
-    }
-}
-
-fn reply_error(query: &zenoh::query::Query, request_id: u64, error: &str) {
-    reply(query, &SegmentReply { request_id, error: error.into(), ..Default::default() });
+/// An error answer to request `request_id`, encoded.
+fn error_reply(request_id: u64, error: &str) -> Vec<u8> {
+    SegmentReply { request_id, error: error.into(), ..Default::default() }.encode_to_vec()
 }
 
 /// The request id of an encoded request, or 0 where it has none (field 2,
@@ -273,7 +256,7 @@ fn peek_request_id(bytes: &[u8]) -> u64 {
 
 /// [`peek_request_id`] of a payload's first bytes (the id comes before the
 /// frames), without copying the payload whole.
-fn peek_payload_id(payload: &zenoh::bytes::ZBytes) -> u64 {
+fn peek_payload_id(payload: &ZBytes) -> u64 {
     use std::io::Read;
     let mut head = Vec::with_capacity(128);
     let _ = payload.reader().take(128).read_to_end(&mut head);
@@ -466,15 +449,6 @@ fn bus(e: impl std::fmt::Display) -> Error {
     Error::Bus(e.to_string())
 }
 
-/// Counts shared with the callback and the stats.
-#[derive(Debug, Default)]
-struct Counts {
-    malformed: AtomicU64,
-    expired: AtomicU64,
-    /// Requests queued now.
-    queued: AtomicU64,
-}
-
 /// Serves `model` on `segdoom/<run>/segment` until `shutdown` (or
 /// `max_requests`), with the default [`Limits`].
 pub fn serve(
@@ -495,205 +469,139 @@ pub fn serve_with(
     limits: &Limits,
     shutdown: &Shutdown,
 ) -> Result<ServeReport> {
-    let (tx, rx) = byte_queue::<Queued>(limits.queue_bytes);
-    let counts = Arc::new(Counts::default());
     let key = keys::segment(&config.run).map_err(bus)?;
     // A second service with this id is refused before it serves; it goes
     // live once its queryable answers.
     let claim = Presence::claim(session, &config.run, ComponentKind::Segmenter, &config.id).map_err(bus)?;
-    let queued = counts.clone();
-    let (refusals, refused) = std::sync::mpsc::sync_channel::<(u64, zenoh::query::Query)>(REFUSALS_WAITING);
-    // Ends once the queryable (the callback holding `refusals`) is gone.
-    std::thread::Builder::new()
-        .name("segment-refusals".into())
-        .spawn(move || {
-            for (id, query) in refused {
-                reply_error(&query, id, QUEUE_FULL);
-            }
-        })
-        .map_err(|e| Error::Data(format!("cannot start the refusal thread: {e}")))?;
-    let queryable = session
-        .declare_queryable(key.clone())
-        .callback(move |query| {
-            // Runs on zenoh's threads: queue and return, never decode, never wait.
-            let bytes = query.payload().map_or(0, zenoh::bytes::ZBytes::len) + QUERY_OVERHEAD;
-            queued.queued.fetch_add(1, Ordering::SeqCst);
-            let refused = {
-                let item = Queued { query, received: Instant::now() };
-                // The queue hands a refused item back by dropping it, so
-                // keep the query to answer: send a clone (a handle).
-                let answer = item.query.clone();
-                if tx.send(item, bytes) { None } else { Some(answer) }
-            };
-            if let Some(mut query) = refused {
-                queued.queued.fetch_sub(1, Ordering::SeqCst);
-                let id = query.payload().map_or(0, peek_payload_id);
-                tracing::debug!(request_id = id, bytes, "segment request refused: the queue is full");
-                // Answered off zenoh's thread (a reply waits when its
-                // requester reads slowly, as a flooder does), without its
-                // payload; with that queue full too, the query is dropped
-                // and its requester's get ends with no reply.
-                drop(query.payload_mut().map(std::mem::take));
-                let _ = refusals.try_send((id, query));
-            }
-        })
-        .wait()
-        .map_err(bus)?;
+    let batch_limits = batching::Limits {
+        max_items: config.max_batch,
+        max_bytes: MAX_BATCH_BYTES,
+        max_wait: config.max_wait,
+        queue_bytes: limits.queue_bytes,
+        overhead: QUERY_OVERHEAD,
+        request_timeout: limits.request_timeout,
+    };
+    let refusals = batching::Refusals {
+        queue_full: Some(QUEUE_FULL.to_string()),
+        deadline_passed: DEADLINE_PASSED.to_string(),
+        stopping: "the service is stopping".to_string(),
+    };
+    let protocol = batching::Protocol { peek_id: peek_payload_id, error_reply };
+    let server =
+        batching::Server::declare(session, key.clone(), "segment", batch_limits, refusals, protocol).map_err(bus)?;
     let stats_pub = claim.go_live().map_err(bus)?;
     tracing::info!(key = %key, backbone = ?model.spec().backbone, device = ?model.device(), max_batch = config.max_batch,
         max_wait_ms = config.max_wait.as_secs_f64() * 1e3, queue_mib = limits.queue_bytes >> 20,
         request_timeout_s = limits.request_timeout.as_secs_f64(), "segmentation service ready");
-    let started = Instant::now();
-    let mut report = ServeReport::default();
-    let mut latencies: Vec<f64> = Vec::new();
-    let mut window: Vec<f64> = Vec::new();
-    let mut last_stats = Instant::now();
-    let mut first_request: Option<Instant> = None;
-    let max_batch = config.max_batch.max(1);
-    let timeout = limits.request_timeout;
-    let sync = |report: &mut ServeReport| {
-        report.malformed = counts.malformed.load(Ordering::SeqCst);
-        report.expired = counts.expired.load(Ordering::SeqCst);
-        report.rejected_queue_full = rx.refused();
-        report.errors = report.malformed + report.expired + report.rejected_queue_full;
+    let mut worker = Segmenting {
+        model,
+        config,
+        stats_pub,
+        started: Instant::now(),
+        report: ServeReport::default(),
+        latencies: Vec::new(),
+        window: Vec::new(),
+        last_stats: Instant::now(),
+        first_request: None,
     };
-    let take = |wait: Duration| -> std::result::Result<Option<Pending>, RecvTimeoutError> {
-        let q = rx.recv_timeout(wait)?;
-        counts.queued.fetch_sub(1, Ordering::SeqCst);
-        Ok(admit(q, timeout, &counts))
-    };
-    while !shutdown.is_triggered() && config.max_requests.is_none_or(|m| report.requests < m) {
-        if last_stats.elapsed().as_secs_f64() >= config.stats_interval_s {
-            sync(&mut report);
-            let queue = (counts.queued.load(Ordering::SeqCst), rx.bytes());
-            publish_stats(&stats_pub, config, &report, &window, queue, started);
-            window.clear();
-            last_stats = Instant::now();
-        }
-        let first = match take(Duration::from_millis(100)) {
-            Ok(Some(p)) => p,
-            Ok(None) | Err(RecvTimeoutError::Timeout) => continue,
-            Err(RecvTimeoutError::Disconnected) => break,
-        };
-        let deadline = first.received + config.max_wait;
-        let first_arrival = *first_request.get_or_insert(first.received);
-        let mut frames = first.frames.len();
-        let mut bytes = rgb_bytes(&first);
-        let mut batch = vec![first];
-        while frames < max_batch && bytes < MAX_BATCH_BYTES {
-            // Past the deadline, whatever already waits still joins: a
-            // backed-up queue must form full batches, not single frames.
-            let now = Instant::now();
-            let next = take(deadline.saturating_duration_since(now));
-            let p = match next {
-                Ok(Some(p)) => p,
-                Ok(None) => continue,
-                Err(_) => break,
-            };
-            frames += p.frames.len();
-            bytes += rgb_bytes(&p);
-            batch.push(p);
-        }
-        // The batch is formed: what waited too long is answered, not computed.
-        let (batch, late): (Vec<Pending>, Vec<Pending>) =
-            batch.into_iter().partition(|p| p.received.elapsed() <= timeout);
-        for p in &late {
-            expire(&p.query, p.request_id, p.received, &counts);
-        }
-        if batch.is_empty() {
-            continue;
-        }
-        if batch.iter().any(|p| p.actor_id != batch[0].actor_id) {
-            report.multi_actor_batches += 1;
-        }
-        let answered = answer(model, batch, max_batch, &mut report, &mut |ms| {
-            latencies.push(ms);
-            window.push(ms);
-        });
-        let passes = match answered {
-            Ok(passes) => passes,
-            Err(e) => {
-                // The model failed (its batch heard why): the requests still
-                // queued hear that the service stops instead of timing out.
-                drop(queryable);
-                drain_stopping(&rx);
-                return Err(e);
-            }
-        };
-        report.busy_seconds = first_arrival.elapsed().as_secs_f64();
-        report.batches += passes.len() as u64;
-        for n in passes {
-            report.largest_batch = report.largest_batch.max(n);
-        }
-    }
-    // No new requests, then an answer for every one still waiting: an actor
-    // hears "stopping" instead of timing out on silence.
-    drop(queryable);
-    drain_stopping(&rx);
-    sync(&mut report);
-    report.seconds = started.elapsed().as_secs_f64();
+    let counts = server.run(&mut worker, shutdown);
+    let mut report = worker.report;
+    // An error (the model failed) came after its batch heard why and the
+    // requests still queued heard that the service stops.
+    let counts = counts?;
+    sync(&mut report, &counts);
+    report.seconds = worker.started.elapsed().as_secs_f64();
     report.mean_batch = report.frames as f64 / (report.batches.max(1)) as f64;
-    report.latency_ms = LatencyMs::of(&latencies);
+    report.latency_ms = LatencyMs::of(&worker.latencies);
     Ok(report)
 }
 
-fn drain_stopping(rx: &ByteReceiver<Queued>) {
-    while let Ok(q) = rx.recv_timeout(Duration::ZERO) {
-        let id = q.query.payload().map_or(0, peek_payload_id);
-        reply_error(&q.query, id, "the service is stopping");
-    }
+/// The refusal counts of `counts` into `report`.
+fn sync(report: &mut ServeReport, counts: &batching::Counts) {
+    report.malformed = counts.malformed;
+    report.expired = counts.expired;
+    report.rejected_queue_full = counts.refused;
+    report.errors = report.malformed + report.expired + report.rejected_queue_full;
 }
 
-fn rgb_bytes(p: &Pending) -> usize {
-    p.frames.iter().map(|f| f.2.len()).sum()
+/// The service's side of the batching loop: the model and what it did.
+struct Segmenting<'a> {
+    model: &'a Segmenter,
+    config: &'a ServeConfig,
+    stats_pub: Presence,
+    started: Instant,
+    report: ServeReport,
+    /// Every request's latency, ms, and those since the last stats.
+    latencies: Vec<f64>,
+    window: Vec<f64>,
+    last_stats: Instant,
+    first_request: Option<Instant>,
 }
 
-fn expire(query: &zenoh::query::Query, request_id: u64, received: Instant, counts: &Counts) {
-    let n = counts.expired.fetch_add(1, Ordering::SeqCst);
-    let waited_ms = received.elapsed().as_secs_f64() * 1e3;
-    if n.is_power_of_two() || n == 0 {
-        tracing::warn!(
-            request_id,
-            waited_ms = format!("{waited_ms:.0}"),
-            so_far = n + 1,
-            "a segment request waited past its deadline"
-        );
-    }
-    reply_error(query, request_id, DEADLINE_PASSED);
-}
+impl batching::Worker for Segmenting<'_> {
+    type Request = Request;
+    type Error = Error;
 
-/// Decodes a request taken off the queue, or answers it: past its deadline
-/// already, or malformed. Its payload is freed here either way.
-fn admit(mut q: Queued, timeout: Duration, counts: &Counts) -> Option<Pending> {
-    let payload = q.query.payload_mut().map(std::mem::take).unwrap_or_default();
-    let size = payload.len();
-    if q.received.elapsed() > timeout {
-        expire(&q.query, peek_payload_id(&payload), q.received, counts);
-        return None;
-    }
-    let decoded = match scan_request(&payload) {
-        Err(e) => Err(e),
-        // Read in place, pieces and all (a large message arrives in many).
-        Ok(()) => decode_request_from(Pieces::of(&payload)),
-    };
-    drop(payload);
-    match decoded {
-        Ok((req, frames)) => Some(Pending {
-            query: q.query,
-            actor_id: req.actor_id,
-            request_id: req.request_id,
-            frames,
-            received: q.received,
-        }),
-        Err((request_id, error)) => {
-            counts.malformed.fetch_add(1, Ordering::SeqCst);
-            tracing::warn!(request_id, "bad segment request: {error}");
-            reply_error(&q.query, request_id, &error);
-            if size >= segdoom_common::alloc::TRIM_AFTER_REFUSED {
-                segdoom_common::alloc::trim();
+    /// Checks the payload as it lies, then decodes it; it is freed on return.
+    fn admit(&mut self, payload: ZBytes) -> std::result::Result<Request, (u64, String)> {
+        let size = payload.len();
+        let decoded = match scan_request(&payload) {
+            Err(e) => Err(e),
+            // Read in place, pieces and all (a large message arrives in many).
+            Ok(()) => decode_request_from(Pieces::of(&payload)),
+        };
+        drop(payload);
+        match decoded {
+            Ok((req, frames)) => Ok(Request { actor_id: req.actor_id, request_id: req.request_id, frames }),
+            Err((request_id, error)) => {
+                tracing::warn!(request_id, "bad segment request: {error}");
+                if size >= segdoom_common::alloc::TRIM_AFTER_REFUSED {
+                    segdoom_common::alloc::trim();
+                }
+                Err((request_id, error))
             }
-            None
         }
+    }
+
+    fn size(&self, request: &Request) -> (usize, usize) {
+        (request.frames.len(), request.frames.iter().map(|f| f.2.len()).sum())
+    }
+
+    fn request_id(&self, request: &Request) -> u64 {
+        request.request_id
+    }
+
+    fn idle(&mut self, counts: &batching::Counts) {
+        if self.last_stats.elapsed().as_secs_f64() >= self.config.stats_interval_s {
+            sync(&mut self.report, counts);
+            let queue = (counts.queued, counts.queued_bytes);
+            publish_stats(&self.stats_pub, self.config, &self.report, &self.window, queue, self.started);
+            self.window.clear();
+            self.last_stats = Instant::now();
+        }
+    }
+
+    fn done(&self) -> bool {
+        self.config.max_requests.is_some_and(|m| self.report.requests >= m)
+    }
+
+    fn answer(&mut self, batch: Vec<Pending>) -> Result<()> {
+        let first_arrival = *self.first_request.get_or_insert(batch[0].received);
+        if batch.iter().any(|p| p.request.actor_id != batch[0].request.actor_id) {
+            self.report.multi_actor_batches += 1;
+        }
+        let (latencies, window) = (&mut self.latencies, &mut self.window);
+        let max_batch = self.config.max_batch.max(1);
+        let passes = answer(self.model, batch, max_batch, &mut self.report, &mut |ms| {
+            latencies.push(ms);
+            window.push(ms);
+        })?;
+        self.report.busy_seconds = first_arrival.elapsed().as_secs_f64();
+        self.report.batches += passes.len() as u64;
+        for n in passes {
+            self.report.largest_batch = self.report.largest_batch.max(n);
+        }
+        Ok(())
     }
 }
 
@@ -709,7 +617,7 @@ fn answer(
     // (request, frame) per size, in arrival order.
     let mut by_size: std::collections::BTreeMap<(u32, u32), Vec<(usize, usize)>> = Default::default();
     for (r, p) in batch.iter().enumerate() {
-        for (f, (h, w, _)) in p.frames.iter().enumerate() {
+        for (f, (h, w, _)) in p.request.frames.iter().enumerate() {
             by_size.entry((*h, *w)).or_default().push((r, f));
         }
     }
@@ -717,7 +625,10 @@ fn answer(
         Ok(done) => done,
         Err(e) => {
             for p in &batch {
-                reply_error(&p.query, p.request_id, &format!("the segmentation service failed: {e}"));
+                batching::reply(
+                    &p.query,
+                    error_reply(p.request.request_id, &format!("the segmentation service failed: {e}")),
+                );
             }
             return Err(e);
         }
@@ -726,7 +637,8 @@ fn answer(
         let masks: Vec<EncodedFrame> = m.into_iter().flatten().collect();
         report.requests += 1;
         report.frames += masks.len() as u64;
-        reply(&p.query, &SegmentReply { request_id: p.request_id, masks, error: String::new(), model_version: 0 });
+        let r = SegmentReply { request_id: p.request.request_id, masks, error: String::new(), model_version: 0 };
+        batching::reply(&p.query, r.encode_to_vec());
         on_latency(p.received.elapsed().as_secs_f64() * 1e3);
     }
     Ok(passes)
@@ -741,13 +653,13 @@ fn segment(
     by_size: std::collections::BTreeMap<(u32, u32), Vec<(usize, usize)>>,
     max_batch: usize,
 ) -> Result<Segmented> {
-    let mut masks: Vec<Vec<Option<EncodedFrame>>> = batch.iter().map(|p| vec![None; p.frames.len()]).collect();
+    let mut masks: Vec<Vec<Option<EncodedFrame>>> = batch.iter().map(|p| vec![None; p.request.frames.len()]).collect();
     let mut passes = Vec::new();
     for ((h, w), slots) in by_size {
         for chunk in slots.chunks(max_batch) {
             let mut bytes = Vec::with_capacity(chunk.len() * (h * w * 3) as usize);
             for &(r, f) in chunk {
-                bytes.extend_from_slice(&batch[r].frames[f].2);
+                bytes.extend_from_slice(&batch[r].request.frames[f].2);
             }
             let rgb = Tensor::from_slice(&bytes).view([chunk.len() as i64, h as i64, w as i64, 3]).to_kind(Kind::Uint8);
             let predicted = model.predict(&rgb).contiguous();
@@ -816,275 +728,4 @@ fn publish_stats(
 }
 
 #[cfg(test)]
-mod tests {
-    use std::collections::BTreeMap;
-    use std::sync::Mutex;
-
-    use super::*;
-    use crate::model::{Backbone, ModelSpec};
-    use segdoom_codec::{ImageCodec, encode_image};
-    use zenoh::handlers::FifoChannelHandler;
-    use zenoh::key_expr::KeyExpr;
-    use zenoh::query::Reply;
-
-    #[test]
-    fn requests_are_checked() {
-        assert!(decode_request(b"\xff\xff\xff").unwrap_err().1.contains("not a SegmentRequest"));
-        let empty = SegmentRequest { request_id: 4, ..Default::default() }.encode_to_vec();
-        assert_eq!(decode_request(&empty).unwrap_err(), (4, "the request holds no frames".into()));
-        let mask = encode_image(ImageCodec::Lz4, &[0; 8], 2, 4, 1).unwrap();
-        let one_channel = SegmentRequest { request_id: 5, rgb: vec![mask], ..Default::default() }.encode_to_vec();
-        assert!(decode_request(&one_channel).unwrap_err().1.contains("3 channels"));
-        let small = encode_image(ImageCodec::Lz4, &[7; 24], 2, 4, 3).unwrap();
-        let tiny = SegmentRequest { request_id: 8, rgb: vec![small], ..Default::default() };
-        assert!(decode_request(&tiny.encode_to_vec()).unwrap_err().1.contains("16 to 2048"), "too small to segment");
-        let rgb = vec![7u8; 16 * 20 * 3];
-        let mut lying = encode_image(ImageCodec::Lz4, &rgb, 16, 20, 3).unwrap();
-        lying.height = 200;
-        let bad = SegmentRequest { request_id: 6, rgb: vec![lying], ..Default::default() }.encode_to_vec();
-        assert_eq!(decode_request(&bad).unwrap_err().0, 6);
-        let good = encode_image(ImageCodec::Lz4, &rgb, 16, 20, 3).unwrap();
-        let ok = SegmentRequest { request_id: 7, rgb: vec![good.clone()], ..Default::default() }.encode_to_vec();
-        let (req, frames) = decode_request(&ok).unwrap();
-        assert_eq!((req.request_id, frames.len(), frames[0].0, frames[0].1), (7, 1, 16, 20));
-        assert_eq!(frames[0].2, rgb);
-        let flood = SegmentRequest { request_id: 9, rgb: vec![good; MAX_FRAMES + 1], ..Default::default() };
-        assert!(decode_request(&flood.encode_to_vec()).unwrap_err().1.contains("at most"));
-    }
-
-    #[test]
-    fn requests_too_large_to_decode_are_refused_before_allocating() {
-        let rgb = vec![1u8; 16 * 16 * 3];
-        let mut big = encode_image(ImageCodec::Lz4, &rgb, 16, 16, 3).unwrap();
-        (big.height, big.width) = (MAX_SIDE, MAX_SIDE);
-        let req = SegmentRequest { request_id: 3, rgb: vec![big; 6], ..Default::default() };
-        let (id, error) = decode_request(&req.encode_to_vec()).unwrap_err();
-        assert_eq!(id, 3);
-        assert!(error.contains("at most 64 MiB"), "{error}");
-        // Nor is a frame that claims a size its data cannot decode to, or
-        // more than 64 MiB claimed in all, copied before it is refused.
-        assert_eq!(scan_request(&req.encode_to_vec().into()).unwrap_err().0, 3);
-        let mut lying = encode_image(ImageCodec::Lz4, &rgb, 16, 16, 3).unwrap();
-        lying.data = vec![0u8; 10_000].into();
-        let liar = SegmentRequest { request_id: 4, rgb: vec![lying], ..Default::default() };
-        let (id, error) = scan_request(&liar.encode_to_vec().into()).unwrap_err();
-        assert_eq!(id, 4);
-        assert!(error.contains("carries 10000 bytes"), "{error}");
-        let fine = SegmentRequest {
-            actor_id: "x".into(),
-            request_id: 5,
-            rgb: vec![encode_image(ImageCodec::Lz4, &rgb, 16, 16, 3).unwrap(); 3],
-        };
-        assert_eq!(scan_request(&fine.encode_to_vec().into()), Ok(()));
-        let cut = fine.encode_to_vec();
-        assert!(scan_request(&cut[..cut.len() - 3].to_vec().into()).unwrap_err().1.contains("not a SegmentRequest"));
-        assert!(scan_request(&b"\xff\xff\xff".to_vec().into()).is_err());
-        // The id is read without decoding the frames.
-        assert_eq!(peek_request_id(&req.encode_to_vec()), 3);
-        let named = SegmentRequest { actor_id: "a".repeat(64), request_id: 77, rgb: vec![] }.encode_to_vec();
-        assert_eq!(peek_request_id(&named), 77);
-        assert_eq!(peek_request_id(&named[..named.len() - 1]), 0, "cut inside the id");
-        assert_eq!(peek_request_id(b"\xff\xff\xff"), 0);
-    }
-
-    /// A served test: the service on a session of its own, `client` run
-    /// against it on another (loopback, no scouting); the report and the
-    /// last stats it published.
-    fn served(
-        limits: &Limits,
-        max_wait: Duration,
-        client: impl FnOnce(&zenoh::Session, &KeyExpr<'static>) + Send,
-    ) -> (ServeReport, BTreeMap<String, f64>) {
-        use segdoom_common::bus::{BusArgs, free_loopback_endpoint};
-        let ep = free_loopback_endpoint().unwrap();
-        let server = zenoh::open(BusArgs::loopback(vec![ep.clone()], vec![]).zenoh_config().unwrap()).wait().unwrap();
-        let session = zenoh::open(BusArgs::loopback(vec![], vec![ep]).zenoh_config().unwrap()).wait().unwrap();
-        let run = RunId::new("segq").unwrap();
-        let config = ServeConfig {
-            run: run.clone(),
-            id: ComponentId::new("segmenter").unwrap(),
-            max_batch: 32,
-            max_wait,
-            stats_interval_s: 0.2,
-            max_requests: None,
-        };
-        let stats: Arc<Mutex<BTreeMap<String, f64>>> = Arc::default();
-        let seen = stats.clone();
-        let _sub = session
-            .declare_subscriber(keys::stats(&run, &config.id).unwrap())
-            .callback(move |s| {
-                let m = segdoom_proto::decode::<ComponentStats>(&s.payload().to_bytes()).unwrap();
-                *seen.lock().unwrap() = m.values.into_iter().collect();
-            })
-            .wait()
-            .unwrap();
-        let model = Segmenter::new(ModelSpec::new(Backbone::Small), tch::Device::Cpu);
-        let key = keys::segment(&run).unwrap();
-        let (stop, shutdown) = Shutdown::new();
-        // The model is not Sync: the service runs here, the client in a thread.
-        let report = std::thread::scope(|s| {
-            let c = s.spawn(|| {
-                client(&session, &key);
-                // One more stats tick after the last reply.
-                std::thread::sleep(Duration::from_millis(500));
-                stop.trigger();
-            });
-            let r = serve_with(&server, &model, &config, limits, &shutdown).unwrap();
-            c.join().unwrap();
-            r
-        });
-        drop(_sub);
-        let _ = session.close().wait();
-        let _ = server.close().wait();
-        let stats = stats.lock().unwrap().clone();
-        (report, stats)
-    }
-
-    fn request(id: u64, frames: Vec<EncodedFrame>) -> Vec<u8> {
-        SegmentRequest { actor_id: "t".into(), request_id: id, rgb: frames }.encode_to_vec()
-    }
-
-    /// Random (incompressible) RGB of `h x w`.
-    fn noise(h: u32, w: u32, seed: u64) -> EncodedFrame {
-        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let rgb: Vec<u8> = (0..h * w * 3)
-            .map(|_| {
-                x ^= x << 13;
-                x ^= x >> 7;
-                x ^= x << 17;
-                x as u8
-            })
-            .collect();
-        encode_image(ImageCodec::Lz4, &rgb, h, w, 3).unwrap()
-    }
-
-    fn ask(session: &zenoh::Session, key: &KeyExpr<'static>, payload: Vec<u8>) -> FifoChannelHandler<Reply> {
-        session.get(key).payload(payload).timeout(Duration::from_secs(30)).wait().unwrap()
-    }
-
-    fn decoded(reply: &Reply) -> SegmentReply {
-        SegmentReply::decode(&*reply.result().unwrap().payload().to_bytes()).unwrap()
-    }
-
-    /// Asks until the service answers (its queryable is declared after the
-    /// test's sessions connect).
-    fn first_answer(session: &zenoh::Session, key: &KeyExpr<'static>, payload: &[u8]) -> SegmentReply {
-        let deadline = Instant::now() + Duration::from_secs(30);
-        loop {
-            if let Ok(r) = ask(session, key, payload.to_vec()).recv() {
-                return decoded(&r);
-            }
-            assert!(Instant::now() < deadline, "the service never answered");
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    /// The queue holds what fits; the rest is answered at once (while the
-    /// worker is still busy) with QUEUE_FULL, and counted, in the report
-    /// and in the published stats.
-    #[test]
-    fn requests_beyond_the_queue_are_refused_at_once_and_counted() {
-        let small = request(1, vec![noise(64, 64, 1)]);
-        let burst: Vec<Vec<u8>> = (0..12).map(|i| request(100 + i, vec![noise(64, 64, i)])).collect();
-        let one = burst[0].len() + QUERY_OVERHEAD;
-        // Uniform frames compress to almost nothing: a long job that fits.
-        let flat = encode_image(ImageCodec::Lz4, &vec![90u8; 144 * 256 * 3], 144, 256, 3).unwrap();
-        let busy = request(2, vec![flat; 96]);
-        let limits = Limits {
-            queue_bytes: (3 * one).max(busy.len() + QUERY_OVERHEAD),
-            request_timeout: Duration::from_secs(60),
-        };
-        let fit = (limits.queue_bytes / one).min(12) as u64;
-        let mut refused = 0u64;
-        let (report, stats) = served(&limits, Duration::from_millis(1), |session, key| {
-            let ready = first_answer(session, key, &small);
-            assert_eq!((ready.request_id, ready.error.as_str(), ready.masks.len()), (1, "", 1));
-            // Larger than the whole queue: refused however empty it is.
-            let huge = request(7, vec![noise(64, 64, 7); 2 * limits.queue_bytes / (64 * 64 * 3) + 1]);
-            let r = decoded(&ask(session, key, huge).recv().unwrap());
-            assert_eq!((r.request_id, r.error.as_str()), (7, QUEUE_FULL));
-            refused += 1;
-            // The worker busy with 96 frames; then the burst.
-            let long = ask(session, key, busy);
-            std::thread::sleep(Duration::from_millis(200));
-            let waiting: Vec<_> = burst.iter().map(|b| ask(session, key, b.clone())).collect();
-            let mut answered = vec![None; waiting.len()];
-            let mut long_done = None;
-            let started = Instant::now();
-            while answered.iter().any(Option::is_none) {
-                assert!(started.elapsed() < Duration::from_secs(60), "not every request was answered");
-                for (i, w) in waiting.iter().enumerate() {
-                    if answered[i].is_none()
-                        && let Some(r) = w.try_recv().unwrap()
-                    {
-                        answered[i] = Some((decoded(&r), Instant::now(), long_done.is_some()));
-                    }
-                }
-                if long_done.is_none()
-                    && let Some(r) = long.try_recv().unwrap()
-                {
-                    let r = decoded(&r);
-                    assert_eq!((r.error.as_str(), r.masks.len()), ("", 96));
-                    long_done = Some(Instant::now());
-                }
-                std::thread::sleep(Duration::from_millis(2));
-            }
-            for (i, a) in answered.into_iter().enumerate() {
-                let (r, _, after_long) = a.unwrap();
-                assert_eq!(r.request_id, 100 + i as u64);
-                if r.error.is_empty() {
-                    assert_eq!(r.masks.len(), 1);
-                } else {
-                    assert_eq!(r.error, QUEUE_FULL);
-                    assert!(!after_long, "a refusal waited for the worker");
-                    refused += 1;
-                }
-            }
-            assert!(refused > 1, "12 requests into a queue of {fit}: none refused");
-            assert!(refused - 1 <= 12 - fit, "{} refused, {fit} fit", refused - 1);
-        });
-        assert_eq!(report.rejected_queue_full, refused);
-        assert_eq!(report.errors, refused);
-        assert_eq!(report.requests, 2 + 12 - (refused - 1));
-        assert_eq!(stats.get("rejected_queue_full"), Some(&(refused as f64)), "{stats:?}");
-    }
-
-    /// A request that waited past its deadline when its batch formed is
-    /// answered with DEADLINE_PASSED, not computed, and counted.
-    #[test]
-    fn a_request_past_its_deadline_is_answered_with_an_error() {
-        // The batch waits 400 ms for company; the request may wait 100 ms.
-        let limits = Limits { request_timeout: Duration::from_millis(100), ..Limits::default() };
-        let (report, stats) = served(&limits, Duration::from_millis(400), |session, key| {
-            let r = first_answer(session, key, &request(5, vec![noise(16, 16, 5)]));
-            assert_eq!((r.request_id, r.error.as_str(), r.masks.len()), (5, DEADLINE_PASSED, 0));
-        });
-        assert_eq!((report.expired, report.errors, report.requests, report.batches), (1, 1, 0, 0), "{report:?}");
-        assert_eq!(stats.get("rejected_expired"), Some(&1.0), "{stats:?}");
-    }
-
-    #[test]
-    fn a_payload_in_pieces_reads_as_a_whole() {
-        let rgb: Vec<u8> = (0..16 * 20 * 3).map(|i| (i % 251) as u8).collect();
-        let frame = encode_image(ImageCodec::Lz4, &rgb, 16, 20, 3).unwrap();
-        let req = SegmentRequest { actor_id: "a".into(), request_id: 11, rgb: vec![frame; 3] }.encode_to_vec();
-        let mut w = zenoh::bytes::ZBytes::writer();
-        for part in [&req[..5], &req[5..6], &req[6..400], &req[400..]] {
-            w.append(part.to_vec().into());
-        }
-        let payload = w.finish();
-        assert!(payload.slices().count() > 1);
-        assert_eq!(scan_request(&payload), Ok(()));
-        let (r, frames) = decode_request_from(Pieces::of(&payload)).unwrap();
-        assert_eq!((r.request_id, frames.len()), (11, 3));
-        assert!(frames.iter().all(|f| f.2 == rgb));
-    }
-
-    #[test]
-    fn percentiles_by_nearest_rank() {
-        let v: Vec<f64> = (1..=100).map(f64::from).collect();
-        let l = LatencyMs::of(&v);
-        assert_eq!((l.p50, l.p90, l.p99, l.max), (50.0, 90.0, 99.0, 100.0));
-        assert_eq!(LatencyMs::of(&[]).max, 0.0);
-    }
-}
+mod tests;

@@ -11,10 +11,11 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use prost::Message;
+use segdoom_actor::config::ActorConfig;
 use segdoom_actor::env::{DoomEnvConfig, EnvConfig};
 use segdoom_actor::game::GameConfig;
 use segdoom_actor::gym::GymConfig;
-use segdoom_actor::service::{self, ActorConfig, ActorReport};
+use segdoom_actor::service::{self, ActorReport};
 use segdoom_codec::decode_frame;
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, ComponentKind, RunId};

@@ -5,11 +5,12 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use prost::Message;
-use segdoom_actor::acting::PolicyKind;
-use segdoom_actor::service::{self, ActorConfig, ActorReport};
+use segdoom_actor::config::ActorConfig;
+use segdoom_actor::service::{self, ActorReport};
 use segdoom_common::bus::BusArgs;
 use segdoom_common::keys::{self, RunId};
 use segdoom_common::shutdown::Shutdown;
+use segdoom_inference::PolicyKind;
 use segdoom_proto::v1::RolloutChunk;
 use zenoh::Wait;
 

@@ -12,7 +12,7 @@ use zenoh::key_expr::KeyExpr;
 use crate::{Error, Result};
 
 /// What a client makes of one reply to its request.
-pub(crate) enum Verdict<T> {
+pub enum Verdict<T> {
     /// The answer (or a refusal that asking again would not change).
     Done(T),
     /// The service is busy or not ready yet (a full queue, weights on their
@@ -26,8 +26,10 @@ pub(crate) enum Verdict<T> {
 
 /// A client's handle on one queryable service.
 #[derive(Clone)]
-pub(crate) struct Service {
+pub struct Service {
+    /// The session the requests go out on.
     pub session: zenoh::Session,
+    /// The queryable's key.
     pub key: KeyExpr<'static>,
     /// Who asks (in every request).
     pub actor_id: String,
